@@ -1,0 +1,185 @@
+r"""Acceleration-aware joint velocity bounds (SPEC section 2; paper section 2).
+
+Three limits are merged into one box ``lo <= qd <= hi`` on the next commanded velocity:
+
+* velocity: :math:`-v_{max} \le \dot q \le v_{max}`;
+* acceleration: :math:`\dot q_{prev} + h a_{min} \le \dot q \le \dot q_{prev} + h a_{max}`;
+* position, coupled to the deceleration :math:`A` available toward the limit, through
+  the staircase speed
+
+  .. math::
+     j(d) = \lfloor (\sqrt{1 + 8 d / (A h^2)} - 1) / 2 \rfloor, \qquad
+     S(d) = \frac{d}{h (j + 1)} + \frac{A h j}{2},
+
+  the fastest speed from which a joint holding each velocity for one period and
+  slowing by at most :math:`A h` per period stops within ``d``. The paper applies it
+  twice, because the coming period's velocity moves the joint before the staircase
+  starts: :math:`P(d) = S(d - h S(d))` (0 when either distance is <= 0).
+
+Conflicts (lo > hi, after an external push or a bad estimate) are resolved by
+priority: position, then acceleration, then velocity. The returned box always has
+lo <= hi, is finite, and never lets a joint cross a position limit.
+
+References:
+  L.-P. Ellekilde, P. Favrholdt, M. Paulin, H. G. Petersen, "Robust control for
+  high-speed visual servoing applications", Int. J. Adv. Robotic Systems 4(3), 2007.
+"""
+
+from __future__ import annotations
+
+import enum
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from qpjax.errors import QpjaxError
+from qpjax.limits import JointLimits
+from qpjax.numerics import check_period, safe_sqrt
+
+
+class Limit(enum.IntEnum):
+  """Which limit made a bound (values of `BoundInfo.lo_by` / `hi_by`)."""
+
+  POSITION = 0
+  VELOCITY = 1
+  ACCELERATION = 2
+
+
+VARIANTS = ("paper", "exact-hold")
+
+
+class BoundInfo(NamedTuple):
+  """Diagnostics of `velocity_bounds`.
+
+  Attributes:
+    lo_by: (n,) int32, the `Limit` that made each lower bound.
+    hi_by: (n,) int32, the `Limit` that made each upper bound.
+    conflict: (n,) bool, the three intervals did not intersect; the box was collapsed
+      by priority (position > acceleration > velocity).
+    nonfinite: () bool, q or qd_prev held NaN/inf; affected joints got the
+      fallback box (decelerate toward 0 as fast as allowed).
+  """
+
+  lo_by: jax.Array
+  hi_by: jax.Array
+  conflict: jax.Array
+  nonfinite: jax.Array
+
+
+def staircase_speed(d: jax.Array, decel: jax.Array, h) -> jax.Array:
+  r"""S(d): the largest speed from which a joint can stop within distance d.
+
+  :math:`S(d) = d / (h (j+1)) + A h j / 2` with
+  :math:`j = \lfloor(\sqrt{1 + 8d/(A h^2)} - 1)/2\rfloor`. Continuous and increasing,
+  S(0) = 0 and S(d) ~ sqrt(2 A d) for large d; 0 for d <= 0.
+
+  Args:
+    d: distance to the limit [rad], any shape.
+    decel: deceleration A > 0 available toward the limit [rad/s^2], broadcastable.
+    h: control period [s].
+  """
+  d = jnp.asarray(d)
+  pos = d > 0
+  dd = jnp.where(pos, d, 0.0)
+  ah2 = decel * h * h
+  j = jnp.floor((safe_sqrt(1.0 + 8.0 * dd / ah2) - 1.0) * 0.5)
+  j = jax.lax.stop_gradient(jnp.maximum(j, 0.0))
+  s = dd / (h * (j + 1.0)) + decel * h * j * 0.5
+  return jnp.where(pos, s, 0.0)
+
+
+def position_speed(d: jax.Array, decel: jax.Array, h, variant: str = "paper") -> jax.Array:
+  """The position bound on the speed toward a limit at distance d (SPEC section 2).
+
+  ``variant="paper"``: P(d) = S(d - h S(d)) (the staircase applied twice; safe for a
+  plant that holds or linearly ramps the commanded velocity).
+  ``variant="exact-hold"``: S(d) (exactly tight for a plant that holds the velocity
+  for one period; not safe for a ramping plant).
+  """
+  s = staircase_speed(d, decel, h)
+  if variant == "exact-hold":
+    return s
+  if variant != "paper":
+    raise QpjaxError(f"unknown variant {variant!r}; expected one of {VARIANTS}")
+  return staircase_speed(d - h * s, decel, h)
+
+
+def _meet(lo, hi, lo_by, hi_by, c_lo, c_hi, c_lab):
+  """Intersect [lo, hi] (higher priority) with [c_lo, c_hi]; if empty, keep the
+  point of [lo, hi] nearest to the other interval."""
+  above = c_lo > hi  # the other interval lies entirely above
+  below = c_hi < lo
+  new_lo = jnp.maximum(lo, c_lo)
+  new_hi = jnp.minimum(hi, c_hi)
+  new_lo_by = jnp.where(c_lo > lo, c_lab, lo_by)
+  new_hi_by = jnp.where(c_hi < hi, c_lab, hi_by)
+  out_lo = jnp.where(above, hi, jnp.where(below, lo, new_lo))
+  out_hi = jnp.where(above, hi, jnp.where(below, lo, new_hi))
+  out_lo_by = jnp.where(above, hi_by, jnp.where(below, lo_by, new_lo_by))
+  out_hi_by = jnp.where(above, hi_by, jnp.where(below, lo_by, new_hi_by))
+  return out_lo, out_hi, out_lo_by, out_hi_by, above | below
+
+
+def velocity_bounds(limits: JointLimits, q: jax.Array, qd_prev: jax.Array, h,
+                    variant: str = "paper"):
+  r"""The box [lo, hi] on the next commanded joint velocity (SPEC section 2).
+
+  .. math::
+     hi = \min(v_{max},\ \dot q_{prev} + h a_{max},\ P(q_{max} - q)), \quad
+     lo = \max(-v_{max},\ \dot q_{prev} + h a_{min},\ -P(q - q_{min})),
+
+  with the upper position bound using the deceleration :math:`|a_{min}|` and the
+  lower one :math:`a_{max}`. A joint at or beyond a limit gets 0 on that side.
+
+  Args:
+    limits: `JointLimits` (n,).
+    q: joint positions (n,) [rad].
+    qd_prev: the velocity commanded at the previous step (n,) [rad/s].
+    h: control period [s] > 0.
+    variant: "paper" or "exact-hold" (see `position_speed`).
+
+  Returns:
+    (lo, hi, info): lo <= hi, both (n,) and finite; info a `BoundInfo`.
+
+  Example:
+    >>> import jax.numpy as jnp, qpjax
+    >>> lim = qpjax.JointLimits(q_min=[-1.], q_max=[1.], v_max=[2.], a_max=[10.])
+    >>> lo, hi, info = qpjax.velocity_bounds(lim, jnp.array([0.999]), jnp.zeros(1), 0.01)
+    >>> bool(hi[0] < 0.3), int(info.hi_by[0]) == qpjax.Limit.POSITION
+    (True, True)
+  """
+  check_period(h)
+  if variant not in VARIANTS:
+    raise QpjaxError(f"unknown variant {variant!r}; expected one of {VARIANTS}")
+  q = jnp.asarray(q)
+  qd_prev = jnp.asarray(qd_prev)
+  if q.shape != limits.q_min.shape or qd_prev.shape != limits.q_min.shape:
+    raise QpjaxError(
+        f"velocity_bounds: q {q.shape} and qd_prev {qd_prev.shape} must match the limits {limits.q_min.shape}")
+  q_ok = jnp.isfinite(q)
+  qd_ok = jnp.isfinite(qd_prev)
+  qd_prev = jnp.where(qd_ok, qd_prev, 0.0)
+  q_safe = jnp.where(q_ok, q, 0.5 * (limits.q_min + limits.q_max))
+
+  p_hi = position_speed(limits.q_max - q_safe, -limits.a_min, h, variant)
+  p_lo = -position_speed(q_safe - limits.q_min, limits.a_max, h, variant)
+  a_lo = qd_prev + h * limits.a_min
+  a_hi = qd_prev + h * limits.a_max
+
+  lab = lambda k: jnp.full(q.shape, int(k), jnp.int32)
+  lo, hi = p_lo, p_hi
+  lo_by, hi_by = lab(Limit.POSITION), lab(Limit.POSITION)
+  lo, hi, lo_by, hi_by, c1 = _meet(lo, hi, lo_by, hi_by, a_lo, a_hi, lab(Limit.ACCELERATION))
+  lo, hi, lo_by, hi_by, c2 = _meet(lo, hi, lo_by, hi_by, -limits.v_max, limits.v_max,
+                                   lab(Limit.VELOCITY))
+
+  # Unknown position: decelerate toward 0 as fast as the acceleration limit allows.
+  stop = jnp.clip(0.0, a_lo, a_hi)
+  lo = jnp.where(q_ok, lo, stop)
+  hi = jnp.where(q_ok, hi, stop)
+  lo_by = jnp.where(q_ok, lo_by, int(Limit.ACCELERATION))
+  hi_by = jnp.where(q_ok, hi_by, int(Limit.ACCELERATION))
+  info = BoundInfo(lo_by=lo_by, hi_by=hi_by, conflict=(c1 | c2) & q_ok,
+                   nonfinite=~(jnp.all(q_ok) & jnp.all(qd_ok)))
+  return lo, hi, info

@@ -1,0 +1,34 @@
+"""Gradient-safe numerical primitives used inside jitted code."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def safe_sqrt(x: jax.Array) -> jax.Array:
+  """sqrt(max(x, 0)) whose gradient is finite (zero) at and below 0."""
+  pos = x > 0
+  return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
+def safe_div(num: jax.Array, den: jax.Array, fallback=0.0) -> jax.Array:
+  """num / den where den != 0, else `fallback`; finite gradients on both branches."""
+  ok = den != 0
+  return jnp.where(ok, num / jnp.where(ok, den, 1.0), fallback)
+
+
+def all_finite(*xs) -> jax.Array:
+  """True iff every element of every array is finite (a scalar bool)."""
+  return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in xs]))
+
+
+def check_period(h) -> None:
+  """Raise at construction if a concrete control period is not a positive finite number."""
+  if isinstance(h, jax.core.Tracer):
+    return
+  arr = np.asarray(h)
+  if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+    from qpjax.errors import QpjaxError
+    raise QpjaxError(f"control period h must be positive and finite, got {h!r}")
