@@ -8,12 +8,17 @@
   * Joint ranges are stored (`range`, radians (compiler angle="radian"), data-sheet values with S2 +-91 and W2 +-255) but NOT
     enforced: every joint has limited="false" (no constraint rows, reverse-mode gradients through
     mjx.step stay valid). envs/robots.py reads jnt_range into qpjax.JointLimits.
-  * Velocity servos: force = kv (ctrl - qvel), clipped to forcerange = the sheet's torque estimates.
+  * Velocity servos (general actuators): force = (kv + b) ctrl - kv qvel, clipped to forcerange = the sheet's
+    torque estimates; b = the joint damping, so the servo feeds its viscous friction forward and tracks
+    ctrl [rad/s] without steady-state error (force - b qvel = (kv + b)(ctrl - qvel)).
     Bodies carry gravcomp="1" and joints actuatorgravcomp="true": gravity compensation is delivered by the
     actuators, and the TOTAL joint actuator torque (servo + compensation) is clipped to actuatorfrcrange.
   * Damping: placeholders of pa10.md section 7.5. Armature: reflected motor inertia (section 7.4).
-  * Contacts disabled. Integrator implicitfast (stiff velocity servos). Physics timestep 0.002 s; the
-    dynamic plant runs several of these per control period.
+  * Contacts disabled. Integrator Euler (joint damping implicit, servo explicit). The servo gains kv are
+    chosen so that h kv / armature < 1 at the physics timestep h = 0.002 s (no overshoot, stable whatever
+    the configuration, since M >= diag(armature)): kv = 300, 300, 80, 80, 2.5, 2.5, 2.5 N m s/rad.
+    (implicitfast is NOT used: MJX's implicit derivative ignores force clamping, which would slow
+    torque-saturated joints by (M + h kv)^-1.) The dynamic plant runs several timesteps per control period.
   * Camera `eye`: eye-in-hand, 4 cm beyond the flange on the tool axis, looking along +z of link7.
     MuJoCo cameras look along their -z with +y up in the image, hence xyaxes="1 0 0 0 -1 0"; the computer-vision
     camera frame (x right, y down, z optical axis) then has the same axes as link7.
@@ -21,14 +26,14 @@
 -->
 <mujoco model="pa10_7c">
   <compiler angle="radian" autolimits="false"/>
-  <option timestep="0.002" integrator="implicitfast" gravity="0 0 -9.81">
+  <option timestep="0.002" integrator="Euler" gravity="0 0 -9.81">
     <flag contact="disable"/>
   </option>
 
   <default>
     <joint type="hinge" limited="false" actuatorgravcomp="true" actuatorfrclimited="true"/>
     <geom type="capsule" contype="0" conaffinity="0" rgba="0.85 0.85 0.85 1"/>
-    <velocity ctrllimited="false" forcelimited="true"/>
+    <general ctrllimited="false" forcelimited="true"/>
   </default>
 
   <worldbody>
@@ -78,12 +83,12 @@
   </worldbody>
 
   <actuator>
-    <velocity name="v_S1" joint="S1" kv="500" forcerange="-265 265"/>
-    <velocity name="v_S2" joint="S2" kv="500" forcerange="-265 265"/>
-    <velocity name="v_S3" joint="S3" kv="200" forcerange="-100 100"/>
-    <velocity name="v_E1" joint="E1" kv="200" forcerange="-100 100"/>
-    <velocity name="v_E2" joint="E2" kv="20" forcerange="-18 18"/>
-    <velocity name="v_W1" joint="W1" kv="20" forcerange="-18 18"/>
-    <velocity name="v_W2" joint="W2" kv="20" forcerange="-18 18"/>
+    <general name="v_S1" joint="S1" gainprm="310" biastype="affine" biasprm="0 0 -300" forcerange="-265 265"/>
+    <general name="v_S2" joint="S2" gainprm="310" biastype="affine" biasprm="0 0 -300" forcerange="-265 265"/>
+    <general name="v_S3" joint="S3" gainprm="85" biastype="affine" biasprm="0 0 -80" forcerange="-100 100"/>
+    <general name="v_E1" joint="E1" gainprm="85" biastype="affine" biasprm="0 0 -80" forcerange="-100 100"/>
+    <general name="v_E2" joint="E2" gainprm="4.5" biastype="affine" biasprm="0 0 -2.5" forcerange="-18 18"/>
+    <general name="v_W1" joint="W1" gainprm="4.5" biastype="affine" biasprm="0 0 -2.5" forcerange="-18 18"/>
+    <general name="v_W2" joint="W2" gainprm="4.5" biastype="affine" biasprm="0 0 -2.5" forcerange="-18 18"/>
   </actuator>
 </mujoco>
