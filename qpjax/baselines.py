@@ -54,6 +54,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from qpjax import kinematics
 from qpjax.limits import JointLimits
@@ -83,16 +84,19 @@ class BaselineInfo(NamedTuple):
 # ----------------------------------------------------------------------------- helpers
 
 
-def pinv(A: jax.Array, *, rcond=None, damping=0.0) -> tuple[jax.Array, jax.Array]:
+def pinv(A: jax.Array, *, rcond=None, damping=0.0, scale=None) -> tuple[jax.Array, jax.Array]:
   r"""Guarded SVD pseudo-inverse of an (m, n) matrix.
 
-  Singular values :math:`\sigma_i \le` ``rcond * max σ`` are dropped; the others are
+  Singular values :math:`\sigma_i \le` ``rcond * scale`` are dropped; the others are
   inverted as :math:`\sigma_i / (\sigma_i^2 + \lambda^2)` with λ = ``damping``.
 
   Args:
     A: (m, n) matrix (finite).
     rcond: relative cutoff; None means ``10 * max(m, n) * eps(dtype)``.
     damping: λ >= 0 (0: the Moore-Penrose pseudo-inverse).
+    scale: what the cutoff is relative to; None means A's largest singular value.
+      (A matrix whose natural scale is known, e.g. rows of a projector, passes 1 so
+      that round-off noise is not inverted.)
 
   Returns:
     (A⁺ (n, m), rank () int32).
@@ -102,7 +106,7 @@ def pinv(A: jax.Array, *, rcond=None, damping=0.0) -> tuple[jax.Array, jax.Array
   if rcond is None:
     rcond = 10.0 * max(m, n) * jnp.finfo(A.dtype).eps
   U, s, Vt = jnp.linalg.svd(A, full_matrices=False)
-  keep = s > rcond * jnp.max(s)
+  keep = s > rcond * (jnp.max(s) if scale is None else scale)
   s_safe = jnp.where(keep, s, 1.0)
   sinv = jnp.where(keep, s_safe / (s_safe**2 + jnp.asarray(damping, A.dtype)**2), 0.0)
   return (Vt.T * sinv) @ U.T, jnp.sum(keep).astype(jnp.int32)
@@ -326,7 +330,7 @@ def normalized_joints(limits: JointLimits, q) -> jax.Array:
 
 
 def iterative_gpm(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, critical=0.8,
-                  passes=4, rcond=None, damping=0.0) -> tuple[jax.Array, BaselineInfo]:
+                  passes=4, rcond=None, damping=0.0, null_rcond=None) -> tuple[jax.Array, BaselineInfo]:
   r"""Iterative joint-limit avoidance (Chaumette & Marchand 2001; SPEC §6.4).
 
   This is the **2001 iterative variant** (not ViSP's 2010
@@ -353,7 +357,11 @@ def iterative_gpm(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, critical=
     critical: critical-area threshold on |q̃| (default 0.8: the paper's 20 % range
       reduction, 10 % at each end).
     passes: number of stopping passes, a static Python int (default 4).
-    rcond, damping: of `pinv` (defaults None and 0).
+    rcond, damping: of `pinv` for A⁺ (defaults None and 0).
+    null_rcond: absolute cutoff on the singular values of S P (P is a projector, of
+      norm 1) in the stopping step (default None: sqrt(eps(dtype)), i.e. 1.5e-8 in
+      float64, 3.5e-4 in float32), so that the round-off in P when A has no null space
+      is not amplified into motion.
   """
   passes = int(passes)
   p = _prepare(limits, q, qd_prev, A, b, h, J)
@@ -362,11 +370,13 @@ def iterative_gpm(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, critical=
   n = p.q.shape[0]
   Ap, rank = pinv(p.A, rcond=rcond, damping=damping)
   P = jnp.eye(n, dtype=p.A.dtype) - Ap @ p.A
+  if null_rcond is None:
+    null_rcond = float(np.sqrt(np.finfo(p.A.dtype).eps))
   qd = Ap @ p.b
   stopped = jnp.zeros((n,), bool)
   for _ in range(passes):
     stopped = stopped | (inside & (qd * qt > 0))
     s = stopped.astype(qd.dtype)
-    SPp, _ = pinv(s[:, None] * P, rcond=rcond)
+    SPp, _ = pinv(s[:, None] * P, rcond=null_rcond, scale=1.0)
     qd = qd - P @ (SPp @ (s * qd))
   return _finish(p, qd, rank, stopped)
