@@ -284,25 +284,25 @@ def test_nan_state_sets_fallback(jitted):
 # ---------------------------------------------------------------------------- batching, dtypes
 
 
-@pytest.mark.parametrize("dtype", [np.float32, np.float64])
 @pytest.mark.parametrize("name", list(CONTROLLERS))
-def test_vmap_jit_and_dtypes(name, dtype):
+def test_vmap_jit_float32(jitted, name):
   rng = np.random.default_rng(13)
   B = 4
-  lim = wide_limits(dtype)
-  A = rng.normal(size=(B, 6, N)).astype(dtype)
-  b = rng.normal(size=(B, 6)).astype(dtype)
-  q = rng.uniform(-1.95, 1.95, size=(B, N)).astype(dtype)
-  qdp = rng.normal(size=(B, N)).astype(dtype)
+  lim32 = wide_limits(np.float32)
+  A = rng.normal(size=(B, 6, N))
+  b = rng.normal(size=(B, 6))
+  q = rng.uniform(-1.95, 1.95, size=(B, N))
+  qdp = rng.normal(size=(B, N))
   f = jax.jit(jax.vmap(CONTROLLERS[name], in_axes=(None, 0, 0, 0, 0, None)))
-  qd, info = f(lim, q, qdp, A, b, H)
-  assert qd.shape == (B, N) and qd.dtype == dtype
+  f32 = lambda x: x.astype(np.float32)
+  qd, info = f(lim32, f32(q), f32(qdp), f32(A), f32(b), H)
+  assert qd.dtype == jnp.float32 and qd.shape == (B, N)
   assert info.fallback.shape == (B,) and info.active.shape == (B, N)
-  assert not np.any(np.asarray(info.fallback))
-  tol = 1e-3 if dtype == np.float32 else 1e-10
-  single = jax.jit(CONTROLLERS[name])
-  for i in range(B):  # batched == single, and the task is met (6 x 7: full row rank)
-    qd_i, _ = single(lim, q[i], qdp[i], A[i], b[i], H)
-    np.testing.assert_allclose(np.asarray(qd[i]), np.asarray(qd_i), rtol=tol, atol=tol)
-    np.testing.assert_allclose(A[i].astype(np.float64) @ np.asarray(qd[i], np.float64), b[i],
-                               rtol=tol, atol=tol * 10)
+  assert info.residual.dtype == jnp.float32 and not np.any(np.asarray(info.fallback))
+  for i in range(B):  # batched float32 == single float64 (shares the compiled function), task met
+    qd_i, info_i = jitted[name](wide_limits(), q[i], qdp[i], A[i], b[i], H)
+    assert qd_i.dtype == jnp.float64
+    np.testing.assert_allclose(np.asarray(qd[i]), np.asarray(qd_i), rtol=2e-3, atol=2e-3)
+    np.testing.assert_array_equal(np.asarray(info.active[i]), np.asarray(info_i.active))
+    np.testing.assert_allclose(A[i] @ np.asarray(qd[i], np.float64), b[i], atol=1e-3)
+    np.testing.assert_allclose(A[i] @ np.asarray(qd_i), b[i], atol=1e-9)

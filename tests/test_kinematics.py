@@ -94,8 +94,8 @@ def test_vmap_jit_float32(qs):
   assert Js.dtype == jnp.float32
   g = jax.jit(jax.vmap(kin.manipulability_gradient))(Js)
   w = jax.jit(jax.vmap(kin.manipulability))(Js)
-  dJ = jax.vmap(kin.jacobian_derivative)(Js)
+  dJ = jax.jit(jax.vmap(kin.jacobian_derivative))(Js)
   assert g.dtype == w.dtype == dJ.dtype == jnp.float32
   assert g.shape == (5, 7) and w.shape == (5,) and dJ.shape == (5, 7, 6, 7)
-  g64 = jax.vmap(kin.manipulability_gradient)(jnp.asarray(Js, jnp.float64))
+  g64 = jax.jit(jax.vmap(kin.manipulability_gradient))(jnp.asarray(Js, jnp.float64))
   np.testing.assert_allclose(np.asarray(g), np.asarray(g64), rtol=1e-3, atol=1e-5)
