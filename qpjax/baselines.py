@@ -57,6 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qpjax import kinematics
+from qpjax.errors import QpjaxError
 from qpjax.limits import JointLimits
 from qpjax.numerics import all_finite, check_period
 
@@ -135,7 +136,7 @@ def _prepare(limits: JointLimits, q, qd_prev, A, b, h, J) -> _Prepared:
   J = None if J is None else arrays[6]
   n = q.shape[-1]
   if A.ndim != 2 or A.shape[1] != n or b.shape != (A.shape[0],) or qd_prev.shape != (n,):
-    raise ValueError(f"shape mismatch: q {q.shape}, qd_prev {qd_prev.shape}, A {A.shape}, b {b.shape}")
+    raise QpjaxError(f"shape mismatch: q {q.shape}, qd_prev {qd_prev.shape}, A {A.shape}, b {b.shape}")
   ok = all_finite(*arrays)
   clean = lambda x: jnp.where(ok, x, jnp.zeros_like(x))
   # q_min/q_max must stay ordered: sanitise them to [-1, 1].

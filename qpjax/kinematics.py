@@ -35,10 +35,12 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from qpjax.errors import QpjaxError
+
 
 def _split(J: jax.Array) -> tuple[jax.Array, jax.Array]:
   if J.ndim != 2 or J.shape[0] != 6:
-    raise ValueError(f"J must be a (6, n) geometric Jacobian, got shape {J.shape}")
+    raise QpjaxError(f"J must be a (6, n) geometric Jacobian, got shape {J.shape}")
   return J[:3].T, J[3:].T  # (n, 3) linear columns, (n, 3) joint axes
 
 
