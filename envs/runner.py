@@ -1,0 +1,328 @@
+"""Batched IBVS episode runner: B episodes x T control steps under jit + vmap + lax.scan (SPEC section 9).
+
+Any controller with the shared signature (DESIGN.md)
+
+    qd, info = controller(limits, q, qd_prev, A, b, h, J=J)      # info.fallback: () bool
+
+runs the cube scene (`envs.ibvs`) on a plant (`envs.plants`). One control step, inside the scan body:
+
+1. the camera sees the true features s(q) (true focal length f) and depths Z;
+2. measurement: s_meas = s + noise_std * N(0, 1) (one PRNG key per episode, split every step);
+   with `latency` on, the controller gets the previous step's measurement (the first step: the current);
+3. the task uses the controller's models: f_est = f * focal_scale, Z_est = Z * depth_scale;
+   A = L_s(s_meas, Z_est, f_est) V J, b = -lam (s_meas - s*)   (SPEC section 5);
+4. qd = controller(limits_est, q, qd_prev_cmd, A, b, h, J=J);
+5. the plant executes qd for h seconds against the TRUE limits.
+
+Every per-episode quantity is a traced leaf of `Episode` (vmappable, differentiable where it makes
+sense, e.g. `limits.a_max` for tuning). Static: T, the tolerance, the trace stride, the plant and the
+controller.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import ibvs
+from envs.plants import Plant, PlantParams, kinematic_plant
+from qpjax import servo
+from qpjax.errors import QpjaxError
+from qpjax.limits import JointLimits
+from qpjax.numerics import all_finite, safe_div
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Episode:
+  """One episode's configuration (all traced; stack with `stack_episodes` for a batch).
+
+  Attributes:
+    q0: (n,) start configuration [rad].
+    s_star: (m,) target features [px].
+    limits: the controller's `JointLimits` (its estimates; a_max is what tuning adjusts).
+    true_limits: the robot's TRUE `JointLimits` (plant clipping, hard stops, violation reference).
+    focal_scale: () f_est / f (camera intrinsics error; 1 = exact).
+    depth_scale: () Z_est / Z (depth-estimate error factor; 1 = true depth).
+    noise_std: () feature noise standard deviation [px].
+    latency: () float, 1.0 = the controller sees features one step late, 0.0 = no latency.
+    payload: () payload at the flange [kg] (dynamic plant).
+    h: () control period [s].
+    lam: () IBVS gain [1/s].
+    key: (2,) uint32 PRNG key.
+  """
+
+  q0: jax.Array
+  s_star: jax.Array
+  limits: JointLimits
+  true_limits: JointLimits
+  focal_scale: jax.Array
+  depth_scale: jax.Array
+  noise_std: jax.Array
+  latency: jax.Array
+  payload: jax.Array
+  h: jax.Array
+  lam: jax.Array
+  key: jax.Array
+
+
+class Metrics(NamedTuple):
+  """Per-episode metrics (SPEC section 9); batched runs add a leading (B,) axis.
+
+  Attributes:
+    success: () bool, final feature error < tol_px.
+    converged: () bool, the error went below tol_px at some step 0..T.
+    conv_step: () int32, first step t in 0..T with error < tol_px; T + 1 if never.
+    conv_time: () conv_step * h [s] (finite; (T + 1) h if never).
+    final_err: () final feature error [px] (max over points of the pixel distance to the target).
+    mean_sq_err: () mean over steps 0..T of the squared error [px^2] (a smooth objective for tuning).
+    limit_hits: (n,) int32, steps at which the plant reported the joint at/over a TRUE position limit.
+    worst_crossing: (n,) largest crossing of the true position limits [rad] (see `PlantEvents.crossing`).
+    crossing_sum: () sum of crossings over steps and joints [rad] (smooth penalty for tuning).
+    vel_violation: (n,) max over steps of |qd_cmd| - v_max_true, >= 0 [rad/s].
+    acc_violation: (n,) max over steps of the commanded acceleration (qd_cmd - qd_cmd_prev) / h beyond the
+      true [a_min, a_max], >= 0 [rad/s^2] (the first step counts from qd_prev = 0).
+    line_dev_max: (k,) max over steps of each point's image distance from the straight segment
+      start -> target [px]; line_dev_mean: (k,) its mean over steps 0..T.
+    out_of_image: () int32, steps (0..T) with a point outside the image or behind the camera.
+    nonfinite: () int32, steps with a non-finite command, feature or position.
+    fallbacks: () int32, steps at which the controller reported `info.fallback`.
+  """
+
+  success: jax.Array
+  converged: jax.Array
+  conv_step: jax.Array
+  conv_time: jax.Array
+  final_err: jax.Array
+  mean_sq_err: jax.Array
+  limit_hits: jax.Array
+  worst_crossing: jax.Array
+  crossing_sum: jax.Array
+  vel_violation: jax.Array
+  acc_violation: jax.Array
+  line_dev_max: jax.Array
+  line_dev_mean: jax.Array
+  out_of_image: jax.Array
+  nonfinite: jax.Array
+  fallbacks: jax.Array
+
+
+class Trace(NamedTuple):
+  """Per-step traces subsampled by `stride`: (T // stride, ...) each, recorded at steps 0, stride, ...
+
+  q (n,) positions before the step, qd (n,) command, s (m,) true features, err () [px].
+  """
+
+  q: jax.Array
+  qd: jax.Array
+  s: jax.Array
+  err: jax.Array
+
+
+def make_episode(scene: ibvs.IbvsScene, q0, *, s_star=None, q_target=None, limits: JointLimits | None = None,
+                 true_limits: JointLimits | None = None, focal_scale=1.0, depth_scale=1.0, noise_std=0.0,
+                 latency=False, payload=0.0, h=0.01, lam=None, seed: int = 0) -> Episode:
+  """Build and validate one `Episode` (host side).
+
+  Give the target either as features `s_star` (m,) [px] or as a configuration `q_target` (n,).
+  Controller and true limits default to the robot's data-sheet limits.
+
+  Raises:
+    QpjaxError: camera behind the target at q0 / q_target (Z <= 0), non-positive h, limits whose shapes
+      do not match the robot, scale factors <= 0, negative noise or payload, no target or two targets.
+  """
+  robot = scene.robot
+  limits = robot.limits if limits is None else limits
+  true_limits = robot.limits if true_limits is None else true_limits
+  ibvs.validate(scene, q0, h=h, limits=limits, name="q0")
+  ibvs.validate(scene, q0, limits=true_limits, name="q0")
+  if (s_star is None) == (q_target is None):
+    raise QpjaxError("make_episode: give exactly one of s_star and q_target")
+  if s_star is None:
+    s_star = ibvs.target_features(scene, q_target)
+  s_star = np.asarray(s_star, float)
+  if s_star.shape != (scene.m,):
+    raise QpjaxError(f"make_episode: s_star must have shape ({scene.m},), got {s_star.shape}")
+  for name, val in (("focal_scale", focal_scale), ("depth_scale", depth_scale)):
+    if not np.isfinite(val) or val <= 0:
+      raise QpjaxError(f"make_episode: {name} must be positive, got {val!r}")
+  for name, val in (("noise_std", noise_std), ("payload", payload)):
+    if not np.isfinite(val) or val < 0:
+      raise QpjaxError(f"make_episode: {name} must be >= 0, got {val!r}")
+  lam = scene.lam if lam is None else lam
+  f = lambda x: jnp.asarray(x, dtype=float)
+  return Episode(q0=f(q0), s_star=f(s_star), limits=limits, true_limits=true_limits,
+                 focal_scale=f(focal_scale), depth_scale=f(depth_scale), noise_std=f(noise_std),
+                 latency=f(1.0 if latency else 0.0), payload=f(payload), h=f(h), lam=f(lam),
+                 key=jax.random.PRNGKey(seed))
+
+
+def _stack_limits(lims) -> JointLimits:
+  """Batched JointLimits (B, n). JointLimits validates concrete fields as (n,) vectors at construction,
+  so the batched object is assembled without re-running that validation (each input was validated)."""
+  out = object.__new__(JointLimits)
+  for f in dataclasses.fields(JointLimits):
+    object.__setattr__(out, f.name, jnp.stack([getattr(l, f.name) for l in lims]))
+  return out
+
+
+def stack_episodes(episodes) -> Episode:
+  """Stack a list of `Episode`s into one batched `Episode` (leading axis B)."""
+  eps = list(episodes)
+  if not eps:
+    raise QpjaxError("stack_episodes: empty list")
+  kw = {}
+  for f in dataclasses.fields(Episode):
+    vals = [getattr(e, f.name) for e in eps]
+    kw[f.name] = _stack_limits(vals) if isinstance(vals[0], JointLimits) else jnp.stack(vals)
+  out = object.__new__(Episode)
+  for k, v in kw.items():
+    object.__setattr__(out, k, v)
+  return out
+
+
+def episode_at(batch: Episode, i: int) -> Episode:
+  """Episode i of a batched `Episode` (for running it alone)."""
+  leaves, tdef = jax.tree_util.tree_flatten(batch)
+  return jax.tree_util.tree_unflatten(tdef, [x[i] for x in leaves])
+
+
+def _feature_error(s, s_star):
+  d = (s - s_star).reshape(-1, 2)
+  return jnp.max(jnp.sqrt(jnp.sum(d * d, axis=-1) + 1e-30))
+
+
+def _segment_distance(p, a, b):
+  """(k,) distance of points p (k, 2) from the segments a -> b (k, 2)."""
+  ab = b - a
+  t = jnp.clip(safe_div(jnp.sum((p - a) * ab, -1), jnp.sum(ab * ab, -1)), 0.0, 1.0)
+  r = p - a - t[:, None] * ab
+  return jnp.sqrt(jnp.sum(r * r, -1) + 1e-30)
+
+
+class _Carry(NamedTuple):
+  plant: Any
+  qd_cmd: jax.Array
+  s_prev: jax.Array
+  key: jax.Array
+  conv_step: jax.Array
+  sq_err: jax.Array
+  hits: jax.Array
+  worst: jax.Array
+  cross_sum: jax.Array
+  vviol: jax.Array
+  aviol: jax.Array
+  dev_max: jax.Array
+  dev_sum: jax.Array
+  out: jax.Array
+  nonfinite: jax.Array
+  fallbacks: jax.Array
+
+
+def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: int, plant: Plant | None = None,
+                tol_px: float = 1.0, stride: int = 0) -> tuple[Metrics, Trace | None]:
+  """Run one episode of T control steps (jittable; vmap over `ep` for a batch).
+
+  Args:
+    scene: the IBVS scene (closed over: constants).
+    controller: `qd, info = controller(limits, q, qd_prev, A, b, h, J=J)`.
+    ep: the `Episode`.
+    T: number of control steps (static).
+    plant: a `Plant` (default: kinematic, ramp integration).
+    tol_px: success tolerance on the feature error [px] (static).
+    stride: 0 = no traces; else record every `stride`-th step (T must be a multiple of stride).
+
+  Returns:
+    (Metrics, Trace or None).
+  """
+  plant = kinematic_plant("ramp") if plant is None else plant
+  if stride < 0 or (stride and T % stride):
+    raise QpjaxError(f"stride must be 0 or divide T = {T}, got {stride}")
+  k = scene.corners.shape[0]
+  n = scene.robot.n
+  params = PlantParams(limits=ep.true_limits, payload=ep.payload)
+  h = ep.h
+  obs0 = ibvs.observe(scene, ep.q0)
+  s0 = obs0.s
+  s0_pts, star_pts = s0.reshape(k, 2), ep.s_star.reshape(k, 2)
+  tl = ep.true_limits
+
+  def image_terms(obs):
+    err = _feature_error(obs.s, ep.s_star)
+    dev = _segment_distance(obs.s.reshape(k, 2), s0_pts, star_pts)
+    vis = jnp.all(servo.in_image(obs.s.reshape(k, 2), obs.Z, scene.width, scene.height))
+    return err, dev, vis
+
+  def step(c: _Carry, t):
+    q = c.plant.q
+    obs = ibvs.observe(scene, q)
+    key, sub = jax.random.split(c.key)
+    s_meas = obs.s + ep.noise_std * jax.random.normal(sub, obs.s.shape, dtype=obs.s.dtype)
+    s_used = jnp.where(ep.latency > 0.5, c.s_prev, s_meas)
+    A, b = ibvs.task(scene, obs, ep.s_star, s=s_used, Z_est=obs.Z * ep.depth_scale,
+                     f_est=scene.f * ep.focal_scale, lam=ep.lam)
+    qd, info = controller(ep.limits, q, c.qd_cmd, A, b, h, J=obs.kin.jac)
+    pstate, ev = plant.step(c.plant, qd, h, params)
+
+    err, dev, vis = image_terms(obs)
+    finite = all_finite(qd, obs.s, pstate.q)
+    acc = (qd - c.qd_cmd) / h
+    c = _Carry(
+        plant=pstate, qd_cmd=qd, s_prev=s_meas, key=key,
+        conv_step=jnp.where((err < tol_px) & (c.conv_step > T), t, c.conv_step),
+        sq_err=c.sq_err + err ** 2,
+        hits=c.hits + ev.hit.astype(jnp.int32),
+        worst=jnp.maximum(c.worst, ev.crossing),
+        cross_sum=c.cross_sum + jnp.sum(ev.crossing),
+        vviol=jnp.maximum(c.vviol, jnp.abs(qd) - tl.v_max),
+        aviol=jnp.maximum(c.aviol, jnp.maximum(acc - tl.a_max, tl.a_min - acc)),
+        dev_max=jnp.maximum(c.dev_max, dev), dev_sum=c.dev_sum + dev,
+        out=c.out + (~vis).astype(jnp.int32),
+        nonfinite=c.nonfinite + (~finite).astype(jnp.int32),
+        fallbacks=c.fallbacks + jnp.asarray(info.fallback).astype(jnp.int32))
+    return c, Trace(q=q, qd=qd, s=obs.s, err=err)
+
+  zn = jnp.zeros(n, dtype=s0.dtype)
+  c0 = _Carry(plant=plant.init(ep.q0, params), qd_cmd=zn, s_prev=s0, key=ep.key,
+              conv_step=jnp.asarray(T + 1, jnp.int32), sq_err=jnp.zeros((), s0.dtype),
+              hits=jnp.zeros(n, jnp.int32), worst=zn, cross_sum=jnp.zeros((), s0.dtype), vviol=zn, aviol=zn,
+              dev_max=jnp.zeros(k, s0.dtype), dev_sum=jnp.zeros(k, s0.dtype), out=jnp.zeros((), jnp.int32),
+              nonfinite=jnp.zeros((), jnp.int32), fallbacks=jnp.zeros((), jnp.int32))
+  ts = jnp.arange(T, dtype=jnp.int32)
+  if stride:
+    def chunk(c, tt):
+      c, tr = jax.lax.scan(step, c, tt)
+      return c, jax.tree_util.tree_map(lambda x: x[0], tr)
+    c, trace = jax.lax.scan(chunk, c0, ts.reshape(T // stride, stride))
+  else:
+    c, _ = jax.lax.scan(lambda c, t: (step(c, t)[0], None), c0, ts)
+    trace = None
+
+  obs_T = ibvs.observe(scene, c.plant.q)
+  err_T, dev_T, vis_T = image_terms(obs_T)
+  conv_step = jnp.where((err_T < tol_px) & (c.conv_step > T), T, c.conv_step)
+  finite_T = all_finite(obs_T.s)
+  metrics = Metrics(
+      success=err_T < tol_px, converged=conv_step <= T, conv_step=conv_step,
+      conv_time=conv_step.astype(h.dtype) * h, final_err=err_T, mean_sq_err=(c.sq_err + err_T ** 2) / (T + 1),
+      limit_hits=c.hits, worst_crossing=c.worst, crossing_sum=c.cross_sum,
+      vel_violation=jnp.maximum(c.vviol, 0.0), acc_violation=jnp.maximum(c.aviol, 0.0),
+      line_dev_max=jnp.maximum(c.dev_max, dev_T), line_dev_mean=(c.dev_sum + dev_T) / (T + 1),
+      out_of_image=c.out + (~vis_T).astype(jnp.int32), nonfinite=c.nonfinite + (~finite_T).astype(jnp.int32),
+      fallbacks=c.fallbacks)
+  return metrics, trace
+
+
+def make_runner(scene: ibvs.IbvsScene, controller: Callable, *, T: int, plant: Plant | None = None,
+                tol_px: float = 1.0, stride: int = 0, batched: bool = True) -> Callable[[Episode], tuple]:
+  """A jitted `episodes -> (Metrics, Trace | None)`; vmapped over a leading batch axis when `batched`.
+
+  Compile once per (T, batch shape); reuse the returned function.
+  """
+  fn = functools.partial(run_episode, scene, controller, T=T, plant=plant, tol_px=tol_px, stride=stride)
+  return jax.jit(jax.vmap(fn) if batched else fn)
