@@ -105,3 +105,34 @@ def test_ibvs_task_vs_fd_on_pa10():
   eps = 1e-6
   fd = (feats(q0 + eps * qd)[0] - feats(q0 - eps * qd)[0]) / (2 * eps)
   np.testing.assert_allclose(A @ qd, fd, rtol=1e-5, atol=1e-3)
+
+
+def test_pbvs_robocatcher_on_pa10():
+  """PBVS rows: A qd matches FD of (position, tool-axis x/y rates); a few pinv steps reduce the error."""
+  from envs import robocatcher
+  sc = robocatcher.make_robocatcher_scene(omega=0.0, phase=2.0)  # a reachable point of the circle
+  q0 = jnp.array([0.0, 0.5, 0.0, 1.4, 0.0, 1.0, 0.0])
+
+  @jax.jit
+  def step(q):
+    A, b = robocatcher.task(sc, q, 0.0)
+    return q + 0.05 * jnp.linalg.pinv(A) @ b, A, b
+
+  import envs
+  _, A, b = step(q0)
+  assert A.shape == (5, 7)
+  qd = jnp.asarray(np.random.default_rng(1).normal(size=7))
+  eps = 1e-6
+  kp, km = envs.kinematics(sc.robot, q0 + eps * qd), envs.kinematics(sc.robot, q0 - eps * qd)
+  np.testing.assert_allclose(A[:3] @ qd, (kp.pos - km.pos) / (2 * eps), atol=1e-6)
+  # angular rows = world x/y angular velocity; check via the tool-axis rate a_dot = w x a
+  k0 = envs.kinematics(sc.robot, q0)
+  w = k0.jac[3:] @ qd
+  np.testing.assert_allclose(A[3:] @ qd, w[:2], atol=1e-12)
+  np.testing.assert_allclose(jnp.cross(w, k0.rot[:, 2]), (kp.rot[:, 2] - km.rot[:, 2]) / (2 * eps), atol=1e-6)
+  err0 = float(robocatcher.tracking_error(sc, q0, 0.0))
+  q = q0
+  for _ in range(20):
+    q = step(q)[0]
+  assert float(robocatcher.tracking_error(sc, q, 0.0)) < 0.5 * err0
+  assert float(envs.kinematics(sc.robot, q).rot[2, 2]) < -0.99  # approach axis down
