@@ -36,7 +36,8 @@ class JointLimits:
     a_min: deceleration limit [rad/s^2] < 0 (the largest velocity decrease per second);
       defaults to -a_max (symmetric limits).
 
-  Scalars broadcast to the length of the vector fields. Invalid values raise
+  Scalars broadcast to the length of the vector fields; leading batch axes (..., n)
+  are allowed (stacked limits for vmapped episodes). Invalid values raise
   `QpjaxError` (a `ValueError`) naming the field and the joint.
 
   Example:
@@ -61,28 +62,29 @@ class JointLimits:
       return  # tracers or pytree placeholders: built by JAX, not by a user
     arrs = {f: np.asarray(v) for f, v in vals.items()}
     vec = [f for f, a in arrs.items() if a.ndim >= 1]
-    if any(a.ndim > 1 for a in arrs.values()):
-      bad = [f for f, a in arrs.items() if a.ndim > 1]
-      raise QpjaxError(f"JointLimits: {bad[0]} must be a scalar or a vector (n,), got shape {arrs[bad[0]].shape}")
-    n = arrs[vec[0]].shape[0] if vec else 1
+    n = arrs[vec[0]].shape[-1] if vec else 1
     for f in vec:
-      if arrs[f].shape[0] != n:
+      if arrs[f].shape[-1] != n:
         raise QpjaxError(
-            f"JointLimits: shape mismatch, {vec[0]} has {n} joints but {f} has {arrs[f].shape[0]}")
+            f"JointLimits: shape mismatch, {vec[0]} has {n} joints but {f} has {arrs[f].shape[-1]}")
+    try:
+      shape = np.broadcast_shapes(*[a.shape for a in arrs.values()], (n,))
+    except ValueError as e:
+      raise QpjaxError(f"JointLimits: fields do not broadcast to a common (..., n) shape: {e}") from None
     dtype = np.result_type(*[a.dtype for a in arrs.values()], np.float32)
     if not np.issubdtype(dtype, np.floating):
       dtype = np.float32
-    arrs = {f: np.broadcast_to(a, (n,)).astype(dtype) for f, a in arrs.items()}
+    arrs = {f: np.broadcast_to(a, shape).astype(dtype) for f, a in arrs.items()}
 
     def check(field, bad, what):
-      idx = np.flatnonzero(bad)
+      idx = np.argwhere(bad)
       if idx.size:
-        j = int(idx[0])
-        raise QpjaxError(f"JointLimits: joint {j}: {field} = {arrs[field][j]!r} {what}")
+        at = tuple(int(i) for i in idx[0])
+        raise QpjaxError(f"JointLimits: joint {at[-1]}: {field} = {arrs[field][at]!r} {what}")
 
     for f in _FIELDS:
       check(f, ~np.isfinite(arrs[f]), "is not finite")
-    check("q_min", arrs["q_min"] >= arrs["q_max"], f"must be < q_max = {arrs['q_max'].tolist()}")
+    check("q_min", arrs["q_min"] >= arrs["q_max"], "must be < q_max")
     check("v_max", arrs["v_max"] <= 0, "must be > 0")
     check("a_max", arrs["a_max"] <= 0, "must be > 0")
     check("a_min", arrs["a_min"] >= 0, "must be < 0")

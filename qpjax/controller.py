@@ -1,0 +1,97 @@
+r"""The QP controller: the velocity box of `bounds` solved with `solver` (SPEC section 1).
+
+.. math::
+   \dot q = \arg\min_{lo \le \dot q \le hi} \tfrac12 \|W (A \dot q - b)\|^2
+            + \tfrac12 \varepsilon \|\dot q\|^2,
+
+with [lo, hi] the merged position/velocity/acceleration box of
+`qpjax.velocity_bounds`. Away from limits and singularities the result is the
+least-squares solution of A qd = b; near them it is the best executable motion.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from qpjax.bounds import velocity_bounds
+from qpjax.errors import QpjaxError
+from qpjax.limits import JointLimits
+from qpjax.solver import DEFAULT_EPS, DEFAULT_ITERS, solve_box_lsq
+
+
+class ControlInfo(NamedTuple):
+  """Diagnostics of `qp_control` (all per problem; add a batch axis under vmap).
+
+  Attributes:
+    lo, hi: (n,) the velocity box.
+    lo_by, hi_by: (n,) int32 `qpjax.Limit` that made each bound.
+    at_lower, at_upper: (n,) bool, the command sits at that bound.
+    residual: () scaled natural residual of the MCP (see `SolveInfo`).
+    objective: () objective value.
+    exact: () bool, the task was realised exactly (A qd = b).
+    iterations: () int32 solver iterations used.
+    fallback: () bool, a non-finite input (q, qd_prev, A, b) was replaced: the
+      command is the box point nearest to qd_prev (decelerating joints whose
+      position is unknown).
+  """
+
+  lo: jax.Array
+  hi: jax.Array
+  lo_by: jax.Array
+  hi_by: jax.Array
+  at_lower: jax.Array
+  at_upper: jax.Array
+  residual: jax.Array
+  objective: jax.Array
+  exact: jax.Array
+  iterations: jax.Array
+  fallback: jax.Array
+
+
+def qp_control(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, weights=None,
+               eps: float = DEFAULT_EPS, iters: int = DEFAULT_ITERS, variant: str = "paper",
+               active0=None):
+  """One control step of the QP controller (Ellekilde et al. 2007).
+
+  Args:
+    limits: `JointLimits` (n,), the controller's (estimated) limits.
+    q: (n,) joint positions [rad].
+    qd_prev: (n,) velocity commanded at the previous step [rad/s].
+    A: (m, n) task matrix (robot Jacobian, or image Jacobian L V J).
+    b: (m,) desired task velocity.
+    h: control period [s] > 0.
+    J: ignored (the shared controller signature; baselines use it).
+    weights: optional (m,) task weights W.
+    eps: Tikhonov weight relative to ||W A||_F^2.
+    iters: static solver iterations.
+    variant: position-bound variant, "paper" or "exact-hold".
+    active0: optional warm start (at_lower, at_upper) from the previous step's info.
+
+  Returns:
+    (qd, info): qd (n,) inside the box and finite; info a `ControlInfo`.
+
+  Example:
+    >>> import jax, jax.numpy as jnp, qpjax
+    >>> lim = qpjax.JointLimits(q_min=-jnp.ones(3), q_max=jnp.ones(3), v_max=1.0, a_max=10.0)
+    >>> A = jnp.array([[1.0, 1.0, 0.0]]); b = jnp.array([0.05])
+    >>> qd, info = qpjax.qp_control(lim, jnp.zeros(3), jnp.zeros(3), A, b, 0.01)
+    >>> round(float(A[0] @ qd), 6), bool(info.exact)
+    (0.05, True)
+  """
+  del J
+  A = jnp.asarray(A)
+  if A.ndim != 2 or A.shape[1] != limits.q_min.shape[-1]:
+    raise QpjaxError(f"qp_control: A must be (m, {limits.q_min.shape[-1]}), got {A.shape}")
+  lo, hi, binfo = velocity_bounds(limits, q, qd_prev, h, variant=variant)
+  qd_prev = jnp.asarray(qd_prev)
+  x0 = jnp.where(jnp.isfinite(qd_prev), qd_prev, 0.0)
+  qd, sinfo = solve_box_lsq(A, b, lo, hi, weights=weights, eps=eps, iters=iters, x0=x0,
+                            active0=active0)
+  info = ControlInfo(lo=lo, hi=hi, lo_by=binfo.lo_by, hi_by=binfo.hi_by,
+                     at_lower=sinfo.at_lower, at_upper=sinfo.at_upper,
+                     residual=sinfo.residual, objective=sinfo.objective, exact=sinfo.exact,
+                     iterations=sinfo.iterations, fallback=sinfo.nonfinite | binfo.nonfinite)
+  return qd, info
