@@ -1,0 +1,236 @@
+"""Randomised PA10 IBVS episodes for Monte Carlo sweeps (SPEC section 9), deterministic in a PRNG key.
+
+`sample_episodes(scene, cfg, key, index)` draws one episode per global episode index (B,) under jit + vmap.
+Episode i depends only on (key, i) (`jax.random.fold_in(key, i)`), never on the batch it is drawn in,
+so chunked, resumed or sharded sweeps see exactly the same episodes.
+
+Per episode (the ranges are the leaves of `SamplingConfig`):
+
+* start configuration q0 = clip(q_home + start_std * N(0, I)) and target configuration
+  q_target = clip(q_home + target_std * N(0, I)) (clipped `q_margin` inside the position limits).
+  Feasibility (both tracked points at depth > z_min and at least margin_px inside the image) is
+  checked for `n_candidates` draws at once (vmap, no Python loop); the first feasible draw is taken.
+  The last candidate is q_home itself (checked feasible by `check_config`), so a feasible episode
+  always exists; `Factors.start_fallback` / `target_fallback` mark episodes that needed it.
+  The target features are s* = s(q_target) (true focal length).
+* focal_scale = f_est / f ~ U(1 - focal_err, 1 + focal_err);
+* depth_scale = Z_est / Z, log-uniform in [1 / (1 + depth_err), 1 + depth_err];
+* noise_std ~ U(0, noise_max) [px]; latency ~ Bernoulli(latency_prob) (one step late);
+* accel_ratio = true a_max / estimated a_max, log-uniform in [accel_ratio_min, accel_ratio_max]
+  (one ratio per episode, all joints; a_min scaled alike). The controller gets the robot's data-sheet
+  estimates (`robot.limits`); the plant gets the scaled TRUE limits. Ratio 1 = exact estimates;
+* payload ~ U(0, payload_max) [kg] (used by the dynamic plant);
+* control period h ~ U(h_min, h_max) [s]; IBVS gain lam (fixed).
+
+`SamplingConfig` is a pytree (all numeric fields traced; `n_candidates` static), so a sweep can vmap or
+differentiate over it; `make_config(**overrides)` validates concrete values and raises `QpjaxError`
+naming the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import ibvs
+from envs.runner import Episode
+from qpjax.errors import QpjaxError
+from qpjax.limits import JointLimits
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SamplingConfig:
+  """Ranges of the randomised factors (see the module docstring). Build with `make_config`.
+
+  Attributes:
+    q_home: (n,) home pose looking at the cube [rad].
+    start_std, target_std: () std of the start / target perturbation around q_home [rad].
+    q_margin: () distance kept from the position limits when clipping [rad].
+    margin_px: () the tracked points must be this far inside the image [px]; z_min: () min depth [m].
+    focal_err: () max relative focal-length error; depth_err: () depth_scale in [1/(1+e), 1+e].
+    noise_max: () max feature-noise std [px]; latency_prob: () probability of one-step latency.
+    accel_ratio_min, accel_ratio_max: () range of true / estimated acceleration limits (log-uniform).
+    payload_max: () [kg]; h_min, h_max: () control period range [s]; lam: () IBVS gain [1/s].
+    n_candidates: draws per configuration for the feasibility filter (static).
+  """
+
+  q_home: jax.Array
+  start_std: jax.Array
+  target_std: jax.Array
+  q_margin: jax.Array
+  margin_px: jax.Array
+  z_min: jax.Array
+  focal_err: jax.Array
+  depth_err: jax.Array
+  noise_max: jax.Array
+  latency_prob: jax.Array
+  accel_ratio_min: jax.Array
+  accel_ratio_max: jax.Array
+  payload_max: jax.Array
+  h_min: jax.Array
+  h_max: jax.Array
+  lam: jax.Array
+  n_candidates: int = dataclasses.field(default=16, metadata=dict(static=True))
+
+
+DEFAULTS = dict(start_std=0.1, target_std=0.1, q_margin=0.05, margin_px=40.0, z_min=0.15,
+                focal_err=0.1, depth_err=0.5, noise_max=1.0, latency_prob=0.5,
+                accel_ratio_min=0.5, accel_ratio_max=2.0, payload_max=5.0, h_min=0.01, h_max=0.02, lam=4.0,
+                n_candidates=16)
+
+FIELDS = tuple(f.name for f in dataclasses.fields(SamplingConfig))
+
+
+def make_config(q_home=ibvs.HOME_Q, **overrides) -> SamplingConfig:
+  """A validated `SamplingConfig` (host side): `DEFAULTS` updated by `overrides`.
+
+  Raises:
+    QpjaxError: unknown field, negative spread, empty or inverted ranges, non-positive h / lam / ratios,
+      probabilities outside [0, 1], fewer than 2 candidates.
+  """
+  unknown = set(overrides) - set(DEFAULTS)
+  if unknown:
+    raise QpjaxError(f"SamplingConfig: unknown field(s) {sorted(unknown)}; known: {sorted(DEFAULTS)}")
+  v = {**DEFAULTS, **overrides}
+  for name, val in v.items():
+    if not np.isfinite(float(val)):
+      raise QpjaxError(f"SamplingConfig: {name} must be finite, got {val!r}")
+  for name in ("start_std", "target_std", "q_margin", "margin_px", "focal_err", "depth_err", "noise_max",
+               "payload_max"):
+    if v[name] < 0:
+      raise QpjaxError(f"SamplingConfig: {name} must be >= 0, got {v[name]!r}")
+  if not v["focal_err"] < 1:
+    raise QpjaxError(f"SamplingConfig: focal_err must be < 1, got {v['focal_err']!r}")
+  if not 0 <= v["latency_prob"] <= 1:
+    raise QpjaxError(f"SamplingConfig: latency_prob must be in [0, 1], got {v['latency_prob']!r}")
+  for lo, hi in (("accel_ratio_min", "accel_ratio_max"), ("h_min", "h_max")):
+    if not 0 < v[lo] <= v[hi]:
+      raise QpjaxError(f"SamplingConfig: need 0 < {lo} <= {hi}, got {v[lo]!r}, {v[hi]!r}")
+  if not v["lam"] > 0 or not v["z_min"] > 0:
+    raise QpjaxError(f"SamplingConfig: lam and z_min must be > 0, got {v['lam']!r}, {v['z_min']!r}")
+  if int(v["n_candidates"]) < 2:
+    raise QpjaxError(f"SamplingConfig: n_candidates must be >= 2, got {v['n_candidates']!r}")
+  q_home = np.asarray(q_home, float)
+  f = lambda x: jnp.asarray(float(x))
+  kw = {k: f(val) for k, val in v.items() if k != "n_candidates"}
+  return SamplingConfig(q_home=jnp.asarray(q_home), n_candidates=int(v["n_candidates"]), **kw)
+
+
+def config_to_dict(cfg: SamplingConfig) -> dict:
+  """JSON-able dict of a config (for run stamps)."""
+  out = {}
+  for name in FIELDS:
+    val = getattr(cfg, name)
+    out[name] = np.asarray(val).tolist() if not isinstance(val, int) else val
+  return out
+
+
+class Factors(NamedTuple):
+  """The randomised factors of each episode (leading (B,) axis in a batch), for reporting.
+
+  focal_scale, depth_scale, noise_std [px], latency (0/1), accel_ratio, payload [kg], h [s]: as in `Episode`;
+  start_err: () initial feature error max_i |s_i(q0) - s*_i| [px];
+  start_fallback, target_fallback: () bool, no random draw was feasible and q_home was used.
+  """
+
+  focal_scale: jax.Array
+  depth_scale: jax.Array
+  noise_std: jax.Array
+  latency: jax.Array
+  accel_ratio: jax.Array
+  payload: jax.Array
+  h: jax.Array
+  start_err: jax.Array
+  start_fallback: jax.Array
+  target_fallback: jax.Array
+
+
+def _feasible(scene: ibvs.IbvsScene, cfg: SamplingConfig, q):
+  """(features (m,), feasible ()) of a configuration: points in front (Z > z_min), margin inside the image."""
+  obs = ibvs.observe(scene, q)
+  uv = obs.s.reshape(-1, 2)
+  mg = cfg.margin_px
+  inside = (jnp.abs(uv[:, 0]) <= scene.width / 2 - mg) & (jnp.abs(uv[:, 1]) <= scene.height / 2 - mg)
+  ok = jnp.all(inside & (obs.Z > cfg.z_min)) & jnp.all(jnp.isfinite(obs.s)) & jnp.all(jnp.isfinite(obs.Z))
+  return obs.s, ok
+
+
+def _log_uniform(key, lo, hi):
+  return jnp.exp(jax.random.uniform(key, (), minval=jnp.log(lo), maxval=jnp.log(hi)))
+
+
+def sample_one(scene: ibvs.IbvsScene, cfg: SamplingConfig, key: jax.Array, index) -> tuple[Episode, Factors]:
+  """Episode number `index` of the stream defined by `key` (jittable; vmap over `index`)."""
+  lim: JointLimits = scene.robot.limits
+  n, K = scene.robot.n, cfg.n_candidates
+  k = jax.random.fold_in(key, index)
+  ks = jax.random.split(k, 10)
+  lo, hi = lim.q_min + cfg.q_margin, lim.q_max - cfg.q_margin
+  home = jnp.clip(cfg.q_home, lo, hi)
+
+  def candidates(kk, std):
+    d = std * jax.random.normal(kk, (K, n))
+    d = d.at[K - 1].set(0.0)  # the last candidate is q_home (feasible, see check_config)
+    return jnp.clip(home + d, lo, hi)
+
+  cands = jnp.concatenate([candidates(ks[0], cfg.start_std), candidates(ks[1], cfg.target_std)])
+  feats, ok = jax.vmap(lambda q: _feasible(scene, cfg, q))(cands)  # (2K, m), (2K,)
+  i0 = jnp.argmax(ok[:K])  # first feasible start (index K-1 = home if none)
+  i1 = jnp.argmax(ok[K:])
+  q0, s0 = cands[i0], feats[i0]
+  s_star = feats[K + i1]
+
+  focal_scale = jax.random.uniform(ks[2], (), minval=1.0 - cfg.focal_err, maxval=1.0 + cfg.focal_err)
+  depth_scale = _log_uniform(ks[3], 1.0 / (1.0 + cfg.depth_err), 1.0 + cfg.depth_err)
+  noise_std = cfg.noise_max * jax.random.uniform(ks[4], ())
+  latency = jax.random.bernoulli(ks[5], cfg.latency_prob).astype(q0.dtype)
+  ratio = _log_uniform(ks[6], cfg.accel_ratio_min, cfg.accel_ratio_max)
+  payload = cfg.payload_max * jax.random.uniform(ks[7], ())
+  h = jax.random.uniform(ks[8], (), minval=cfg.h_min, maxval=cfg.h_max)
+
+  dt = q0.dtype
+  est = JointLimits(q_min=lim.q_min.astype(dt), q_max=lim.q_max.astype(dt), v_max=lim.v_max.astype(dt),
+                    a_max=lim.a_max.astype(dt), a_min=lim.a_min.astype(dt))
+  true = JointLimits(q_min=est.q_min, q_max=est.q_max, v_max=est.v_max, a_max=est.a_max * ratio,
+                     a_min=est.a_min * ratio)
+  ep = Episode(q0=q0, s_star=s_star, limits=est, true_limits=true, focal_scale=focal_scale,
+               depth_scale=depth_scale, noise_std=noise_std, latency=latency, payload=payload, h=h,
+               lam=cfg.lam.astype(dt), key=ks[9])
+  d = (s0 - s_star).reshape(-1, 2)
+  start_err = jnp.max(jnp.sqrt(jnp.sum(d * d, -1)))
+  fac = Factors(focal_scale=focal_scale, depth_scale=depth_scale, noise_std=noise_std, latency=latency,
+                accel_ratio=ratio, payload=payload, h=h, start_err=start_err,
+                start_fallback=~jnp.any(ok[:K - 1]), target_fallback=~jnp.any(ok[K:2 * K - 1]))
+  return ep, fac
+
+
+def sample_episodes(scene: ibvs.IbvsScene, cfg: SamplingConfig, key: jax.Array, index) -> tuple[Episode, Factors]:
+  """Batched episodes for the global indices `index` (B,) (jittable; episode i depends on (key, i) only)."""
+  return jax.vmap(lambda i: sample_one(scene, cfg, key, i))(jnp.asarray(index))
+
+
+def make_sampler(scene: ibvs.IbvsScene, cfg: SamplingConfig):
+  """A jitted `(key, index (B,)) -> (Episode batch, Factors)` (compile once per batch size)."""
+  return jax.jit(lambda key, index: sample_episodes(scene, cfg, key, index))
+
+
+def check_config(scene: ibvs.IbvsScene, cfg: SamplingConfig) -> None:
+  """Check on the host that q_home (clipped to the margin) is feasible, so every episode is.
+
+  Raises:
+    QpjaxError: q_home of the wrong shape, or its view of the cube violates the depth / margin conditions.
+  """
+  n = scene.robot.n
+  if np.shape(cfg.q_home) != (n,):
+    raise QpjaxError(f"SamplingConfig: q_home must have shape ({n},), got {np.shape(cfg.q_home)}")
+  lim = scene.robot.limits
+  home = jnp.clip(cfg.q_home, lim.q_min + cfg.q_margin, lim.q_max - cfg.q_margin)
+  s, ok = jax.jit(lambda q: _feasible(scene, cfg, q))(home)
+  if not bool(ok):
+    raise QpjaxError(f"SamplingConfig: q_home does not see the tracked points margin_px = "
+                     f"{float(cfg.margin_px)} inside the image in front of the camera (features {np.asarray(s)})")
