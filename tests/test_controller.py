@@ -1,0 +1,113 @@
+"""qp_control: composition, gradients (jvp/grad vs finite differences), bad input, batching."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import qpjax
+
+H = 0.01
+
+
+def _setup(seed=0):
+  rng = np.random.default_rng(seed)
+  lim = qpjax.JointLimits(q_min=-np.ones(7) * 2, q_max=np.ones(7) * 2, v_max=np.full(7, 1.5),
+                          a_max=np.array([5, 5, 10, 10, 30, 30, 30.0]))
+  A = rng.standard_normal((4, 7))
+  return lim, A, rng
+
+
+def test_free_motion_is_least_squares():
+  lim, A, rng = _setup()
+  q = jnp.zeros(7); qd_prev = jnp.zeros(7)
+  b = 0.01 * rng.standard_normal(4)
+  qd, info = qpjax.qp_control(lim, q, qd_prev, A, b, H)
+  ref = np.linalg.pinv(A) @ b
+  assert np.allclose(np.asarray(qd), ref, atol=1e-7)
+  assert bool(info.exact) and not bool(info.fallback)
+
+
+def test_command_always_inside_box_and_limits():
+  lim, A, rng = _setup(1)
+  f = jax.jit(jax.vmap(lambda q, qp, b: qpjax.qp_control(lim, q, qp, A, b, H)))
+  q = rng.uniform(-2.2, 2.2, (512, 7)); qp = rng.uniform(-2, 2, (512, 7)); b = 10 * rng.standard_normal((512, 4))
+  qd, info = f(q, qp, b)
+  qd = np.asarray(qd)
+  assert np.all(np.isfinite(qd))
+  assert np.all(qd >= np.asarray(info.lo)) and np.all(qd <= np.asarray(info.hi))
+  # vmap equals a loop
+  for i in range(3):
+    qi, _ = qpjax.qp_control(lim, q[i], qp[i], A, b[i], H)
+    assert np.allclose(np.asarray(qi), qd[i], atol=1e-10)
+
+
+def _fd(f, x, d, h=1e-4):  # the solve is accurate to ~1e-11: keep h well above that
+  return (np.asarray(f(x + h * d)) - np.asarray(f(x - h * d))) / (2 * h)
+
+
+def test_gradients_match_finite_differences():
+  lim, A, rng = _setup(2)
+  q = jnp.array([0.3, -0.2, 1.9969, 0.1, -1.9967, 0.0, 0.5])  # two joints near limits
+  qd_prev = jnp.array([0.0, 0.2, 0.1, -0.1, -0.1, 0.0, 0.3])
+  b = jnp.asarray(2.0 * rng.standard_normal(4))
+  qd, info = qpjax.qp_control(lim, q, qd_prev, A, b, H)
+  assert int(np.sum(np.asarray(info.at_lower | info.at_upper))) >= 2  # constraints active
+  w = jnp.asarray(rng.standard_normal(7))
+  cases = {
+      "b": (b, lambda v: qpjax.qp_control(lim, q, qd_prev, A, v, H)[0]),
+      "A": (jnp.asarray(A), lambda v: qpjax.qp_control(lim, q, qd_prev, v, b, H)[0]),
+      "a_max": (lim.a_max, lambda v: qpjax.qp_control(lim.replace(a_max=v), q, qd_prev, A, b, H)[0]),
+      "q": (q, lambda v: qpjax.qp_control(lim, v, qd_prev, A, b, H)[0]),
+      "qd_prev": (qd_prev, lambda v: qpjax.qp_control(lim, q, v, A, b, H)[0]),
+  }
+  nonzero = 0
+  for name, (x, f) in cases.items():
+    d = jnp.asarray(rng.standard_normal(np.shape(x)))
+    fd = _fd(f, x, d)
+    _, jv = jax.jvp(f, (x,), (d,))
+    assert np.allclose(np.asarray(jv), fd, atol=1e-6, rtol=1e-5), name
+    g = jax.grad(lambda v: jnp.dot(w, f(v)))(x)
+    assert float(jnp.sum(g * d)) == pytest.approx(float(np.dot(np.asarray(w), fd)), abs=1e-6, rel=1e-5), name
+    nonzero += np.abs(fd).max() > 1e-8
+  assert nonzero == len(cases)  # every input actually influences the command
+  jac = jax.jacfwd(lambda v: qpjax.qp_control(lim.replace(a_max=v), q, qd_prev, A, b, H)[0])(lim.a_max)
+  assert jac.shape == (7, 7) and np.all(np.isfinite(np.asarray(jac)))
+
+
+@pytest.mark.parametrize("where", ["A", "b", "q", "qd_prev"])
+@pytest.mark.parametrize("value", [np.nan, np.inf])
+def test_nonfinite_input_gives_finite_in_box_flagged_output(where, value):
+  lim, A, rng = _setup(3)
+  args = dict(q=np.zeros(7), qd_prev=np.full(7, 0.2), A=A.copy(), b=rng.standard_normal(4))
+  arr = args[where]
+  arr.flat[1] = value
+  qd, info = jax.jit(lambda q, qp, A, b: qpjax.qp_control(lim, q, qp, A, b, H))(
+      args["q"], args["qd_prev"], args["A"], args["b"])
+  qd = np.asarray(qd)
+  assert np.all(np.isfinite(qd)) and bool(info.fallback)
+  assert np.all(qd >= np.asarray(info.lo)) and np.all(qd <= np.asarray(info.hi))
+
+
+def test_float32_and_no_recompile():
+  lim, A, rng = _setup(4)
+  lim32 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), lim)
+  traces = []
+
+  @jax.jit
+  def f(q, b):
+    traces.append(1)
+    return qpjax.qp_control(lim32, q, jnp.zeros(7, jnp.float32), jnp.asarray(A, jnp.float32), b, H)
+
+  qd, info = f(jnp.zeros(7, jnp.float32), jnp.asarray(0.01 * rng.standard_normal(4), jnp.float32))
+  assert qd.dtype == jnp.float32 and np.all(np.isfinite(np.asarray(qd)))
+  f(jnp.ones(7, jnp.float32) * 0.1, jnp.zeros(4, jnp.float32))
+  assert len(traces) == 1
+
+
+def test_bad_shapes_raise():
+  lim, A, _ = _setup()
+  with pytest.raises(ValueError, match="A must be"):
+    qpjax.qp_control(lim, jnp.zeros(7), jnp.zeros(7), np.ones((4, 6)), np.ones(4), H)
+  with pytest.raises(ValueError, match="period"):
+    qpjax.qp_control(lim, jnp.zeros(7), jnp.zeros(7), A, np.ones(4), 0.0)
