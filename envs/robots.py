@@ -192,11 +192,13 @@ def register_robot(name: str, loader: Callable[[], Robot]) -> None:
 
 
 def load_robot(name: str) -> Robot:
-  """Load a registered robot by name (currently: 'pa10').
+  """Load a registered robot by name ('pa10'; 'panda', 'ur5', 'kinova' from `envs.arms`).
 
   Raises:
     QpjaxError: unknown name (the message lists the known ones).
   """
+  if name not in _REGISTRY:
+    import envs.arms  # noqa: F401  (lazy: registers the example-robot-data arms)
   if name not in _REGISTRY:
     raise QpjaxError(f"unknown robot {name!r}; known robots: {sorted(_REGISTRY)}")
   return _REGISTRY[name]()
