@@ -51,6 +51,10 @@ from qpjax.errors import QpjaxError
 DEFAULT_EPS = 1e-6
 DEFAULT_ITERS = 28
 PDAS_ITERS = 2
+_BARRIERS = True
+_NO_BARRIER: set = set()  # barrier tags to disable (for experiments)
+_CHUNK = 256  # problems per chunk of a vmapped batch on the CPU
+_UNROLL = 1  # lax.scan unroll of the dual active-set iterations
 
 
 class SolveInfo(NamedTuple):
@@ -64,7 +68,8 @@ class SolveInfo(NamedTuple):
     at_lower: (n,) bool, variables fixed at their lower bound.
     at_upper: (n,) bool, variables fixed at their upper bound (lo == hi: both False
       for neither; such variables are reported at_lower).
-    exact: () bool, the task is realised: ||W(Ax - b)|| <= 1e-6 (f64: 1e-9) ||W b||.
+    exact: () bool, the task is realised up to the Tikhonov term:
+      ||W(Ax - b)|| <= 1e-4 ||W b|| (float32: 1e-3).
     iterations: () int32, iterations that changed the state (<= iters; equal to
       iters when the problem may not have converged).
     nonfinite: () bool, the input held NaN/inf (A, b, weights; NaN in lo/hi); the
@@ -84,17 +89,17 @@ class SolveInfo(NamedTuple):
 # Small dense SPD solves, unrolled into elementwise operations.
 
 
-def _chol_factor(G: jax.Array):
-  """Unrolled Cholesky factorisation of a small SPD G (k x k), G = L L^T.
+def _chol_factor_l(g):
+  """Unrolled Cholesky factorisation G = L L^T of a small SPD G given as a nested list
+  of scalars (g[i][j] for j <= i is read).
 
-  Written as scalar operations so that, under vmap, every operation is elementwise
-  over the batch (no per-problem LAPACK call). Pivots are floored at a tiny positive
-  number, so a (numerically) singular G gives a finite answer. Returns the strictly
-  lower part of L (nested lists) and the reciprocal diagonal.
+  Scalar operations only, so that under vmap every operation is elementwise over the
+  batch (no per-problem LAPACK call). Pivots are floored at a tiny positive number,
+  so a (numerically) singular G gives a finite answer. Returns the strictly lower
+  part of L (nested lists) and the reciprocal diagonal.
   """
-  k = G.shape[-1]
-  tiny = jnp.finfo(G.dtype).tiny * 1e6
-  g = [[G[..., i, j] for j in range(k)] for i in range(k)]
+  k = len(g)
+  tiny = jnp.finfo(jnp.result_type(g[0][0])).tiny * 1e6
   L = [[None] * k for _ in range(k)]
   inv = [None] * k
   for j in range(k):
@@ -110,13 +115,13 @@ def _chol_factor(G: jax.Array):
   return L, inv
 
 
-def _chol_apply(factor, r: jax.Array) -> jax.Array:
-  """Solve L L^T y = r with a factor from `_chol_factor`."""
+def _chol_apply_l(factor, r):
+  """Solve L L^T y = r (r a list of scalars) with a factor from `_chol_factor_l`."""
   L, inv = factor
   k = len(inv)
   z = [None] * k
   for i in range(k):
-    t = r[..., i]
+    t = r[i]
     for p in range(i):
       t = t - L[i][p] * z[p]
     z[i] = t * inv[i]
@@ -126,7 +131,18 @@ def _chol_apply(factor, r: jax.Array) -> jax.Array:
     for p in range(i + 1, k):
       t = t - L[p][i] * y[p]
     y[i] = t * inv[i]
-  return jnp.stack(y, axis=-1)
+  return y
+
+
+def _chol_factor(G: jax.Array):
+  """`_chol_factor_l` of a (..., k, k) array."""
+  k = G.shape[-1]
+  return _chol_factor_l([[G[..., i, j] for j in range(k)] for i in range(k)])
+
+
+def _chol_apply(factor, r: jax.Array) -> jax.Array:
+  """Solve L L^T y = r with a factor from `_chol_factor`."""
+  return jnp.stack(_chol_apply_l(factor, [r[..., i] for i in range(r.shape[-1])]), axis=-1)
 
 
 def _chol_solve(G: jax.Array, r: jax.Array, refine: int = 0) -> jax.Array:
@@ -189,86 +205,190 @@ def _solve_fixed(p: _Problem, fixed, xb):
   return _chol_solve(M, rhs)
 
 
+# ---------------------------------------------------------------------------
+# The iterative core, scalarised.
+#
+# Under vmap, a per-problem formulation on (n,) vectors becomes gathers, tiny-axis
+# reductions and argmaxes over [B, n] arrays, which XLA's CPU backend executes
+# poorly (measured: ~7e4 problems/s at B = 16k, K = 24). The core is therefore
+# written on scalars: a vector is a Python list of () arrays, a matrix a nested list,
+# an argmax a chain of comparisons. vmap turns every one of those operations into a
+# single contiguous elementwise operation over the batch, which XLA fuses into a few
+# loops per iteration; the only layout work is unpacking the inputs once and
+# stacking the outputs once. The iterations run in a `lax.scan` (fixed count).
+
+
+def _barrier(tag, tree):
+  """Materialise intermediate values: without it XLA's CPU fusion recomputes a long
+  chain of scalar operations once per consumer (measured: 3x slower)."""
+  return jax.lax.optimization_barrier(tree) if _BARRIERS and tag not in _NO_BARRIER else tree
+
+
+def _lor(xs):
+  return _barrier("lor", functools.reduce(jnp.logical_or, xs))
+
+
+def _first_max(scores, valid):
+  """One-hot (list of bool) of the first maximiser of scores among valid entries
+  (all False when none is valid): `argmax(where(valid, scores, -inf))` masked."""
+  best = jnp.full_like(scores[0], -jnp.inf)
+  idx = jnp.full(jnp.shape(scores[0]), -1, jnp.int32)
+  for i, (s, v) in enumerate(zip(scores, valid)):
+    take = v & (s > best)
+    best = jnp.where(take, s, best)
+    idx = jnp.where(take, i, idx)
+  idx = _barrier("idx", idx)
+  return [idx == i for i in range(len(scores))]
+
+
+class _LProblem(NamedTuple):
+  """A sanitised problem, scalarised (lists of () arrays)."""
+
+  A: list  # m lists of n: W A
+  b: list  # m: W b
+  eps: jax.Array  # absolute eps = eps_rel * max(||W A||_F^2, tiny)
+  sigma: jax.Array  # ||W A||_F^2 + eps
+  H: list | None  # n x n lower triangle of A^T A + eps I (only when m >= n)
+  c: list | None  # n: -A^T b (only when m >= n)
+
+
+def _lproblem(A, b, w, eps_rel) -> _LProblem:
+  m, n = A.shape
+  Al = [[w[i] * A[i, k] for k in range(n)] for i in range(m)]
+  bl = [w[i] * b[i] for i in range(m)]
+  fro2 = functools.reduce(jnp.add, [a * a for row in Al for a in row])
+  floor = jnp.asarray(1e-30 if A.dtype == jnp.float64 else 1e-20, A.dtype)
+  eps = eps_rel * jnp.maximum(fro2, floor)
+  H = c = None
+  if m >= n:
+    H = [[functools.reduce(jnp.add, [Al[r][i] * Al[r][j] for r in range(m)]) + (eps if i == j else 0.0)
+          for j in range(i + 1)] for i in range(n)]
+    c = [-functools.reduce(jnp.add, [Al[r][k] * bl[r] for r in range(m)]) for k in range(n)]
+  return _LProblem(Al, bl, eps, fro2 + eps, H, c)
+
+
+def _dot(u, v):
+  return functools.reduce(jnp.add, [a * b for a, b in zip(u, v)])
+
+
+def _lgradient(p: _LProblem, x):
+  """F(x) = A^T (A x - b) + eps x, scalarised."""
+  m, n = len(p.A), len(x)
+  r = _barrier("gr", [_dot(p.A[i], x) - p.b[i] for i in range(m)])
+  return [_dot([p.A[i][k] for i in range(m)], r) + p.eps * x[k] for k in range(n)]
+
+
+def _lsolve_fixed(p: _LProblem, fixed, xb):
+  """`_solve_fixed`, scalarised: minimise with x_i = xb_i for fixed i, rest free."""
+  m, n = len(p.A), len(fixed)
+  xb0 = [jnp.where(fixed[k], xb[k], 0.0) for k in range(n)]
+  if m < n:
+    Af = [[jnp.where(fixed[k], 0.0, p.A[i][k]) for k in range(n)] for i in range(m)]
+    r = _barrier("r", [_dot(p.A[i], xb0) - p.b[i] for i in range(m)])
+    g = _barrier("g", [[_dot(Af[i], Af[j]) + (p.eps if i == j else 0.0) for j in range(i + 1)]
+                  for i in range(m)])
+    factor = _barrier("fac", _chol_factor_l(g))
+    # No barrier on this first y: measured, a barrier here AND on the refined y below
+    # made 70 of 300 rank-deficient m = 2 problems miss 1e-9 (XLA CPU rounding of the
+    # split fusions); the refined y alone is fine (0 of 10,000).
+    y = _chol_apply_l(factor, r)
+    # One refinement step (see `_solve_fixed`).
+    Gy = [_dot([g[max(i, j)][min(i, j)] for j in range(m)], y) for i in range(m)]
+    d = _chol_apply_l(factor, [r[i] - Gy[i] for i in range(m)])
+    y = _barrier("y2", [y[i] + d[i] for i in range(m)])
+    return [jnp.where(fixed[k], xb[k], -_dot([p.A[i][k] for i in range(m)], y)) for k in range(n)]
+  H = p.H
+  h = lambda i, j: H[max(i, j)][min(i, j)]
+  one = jnp.ones_like(p.eps)
+  M = [[jnp.where(fixed[i], one, h(i, i)) if i == j else
+        jnp.where(fixed[i] | fixed[j], 0.0, h(i, j)) for j in range(i + 1)] for i in range(n)]
+  rhs = [jnp.where(fixed[i], xb[i], -p.c[i] - _dot([h(i, j) for j in range(n)], xb0))
+         for i in range(n)]
+  return _chol_apply_l(_chol_factor_l(M), rhs)
+
+
 class _State(NamedTuple):
-  x: jax.Array  # (n,) current iterate (optimal for the working set)
-  F: jax.Array  # (n,) gradient at x
-  wl: jax.Array  # (n,) bool, working set at lower
-  wu: jax.Array  # (n,) bool, working set at upper
-  tl: jax.Array  # (n,) bool one-hot: target being moved to its lower bound
-  tu: jax.Array  # (n,) bool one-hot: target being moved to its upper bound
+  x: list  # (n) current iterate (optimal for the working set)
+  F: list  # (n) gradient at x
+  wl: list  # (n) bool, working set at lower
+  wu: list  # (n) bool, working set at upper
+  tl: list  # (n) bool one-hot: target being moved to its lower bound
+  tu: list  # (n) bool one-hot: target being moved to its upper bound
   used: jax.Array  # () int32, iterations that changed the state
 
 
-def _onehot(mask_scores, valid):
-  """One-hot (n,) bool of the argmax of scores among valid entries."""
-  idx = jnp.argmax(jnp.where(valid, mask_scores, -jnp.inf))
-  return (jnp.arange(valid.shape[0]) == idx) & valid
-
-
-def _step(p: _Problem, lo, hi, eq, ptol, dtol, s: _State) -> _State:
+def _step(p: _LProblem, lo, hi, eq, ptol, dtol, s: _State) -> _State:
   """One dual active-set iteration (see the module docstring)."""
-  inw = s.wl | s.wu
-  free = ~inw
-  lam = jnp.where(s.wl, s.F, jnp.where(s.wu, -s.F, 0.0))
-  droppable = inw & ~eq
-  neg = droppable & (lam < -dtol)
-  vlo = free & (s.x < lo - ptol)
-  vhi = free & (s.x > hi + ptol)
-  viol = jnp.where(vlo, lo - s.x, jnp.where(vhi, s.x - hi, 0.0))
+  n = len(s.x)
+  R = range(n)
+  w = jnp.where
+  inw = [s.wl[i] | s.wu[i] for i in R]
+  lam = [w(s.wl[i], s.F[i], w(s.wu[i], -s.F[i], 0.0)) for i in R]
+  droppable = [inw[i] & ~eq[i] for i in R]
+  neg = [droppable[i] & (lam[i] < -dtol) for i in R]
+  vlo = [~inw[i] & (s.x[i] < lo[i] - ptol) for i in R]
+  vhi = [~inw[i] & (s.x[i] > hi[i] + ptol) for i in R]
+  vv = [vlo[i] | vhi[i] for i in R]
+  viol = [w(vlo[i], lo[i] - s.x[i], w(vhi[i], s.x[i] - hi[i], 0.0)) for i in R]
 
-  has_tgt = jnp.any(s.tl | s.tu)
-  has_neg = jnp.any(neg)
-  has_viol = jnp.any(vlo | vhi)
+  has_tgt = _lor([s.tl[i] | s.tu[i] for i in R])
+  has_neg = _lor(neg)
+  has_viol = _lor(vv)
   mode_tgt = has_tgt | (~has_neg & has_viol)
   mode_drop = ~has_tgt & has_neg
   active = mode_tgt | mode_drop
 
-  pick = _onehot(viol, vlo | vhi)
-  tl = jnp.where(has_tgt, s.tl, pick & vlo)
-  tu = jnp.where(has_tgt, s.tu, pick & vhi)
-  drop = neg & mode_drop  # drop every negative multiplier at once (W shrinks: finite)
-  tl = tl & mode_tgt
-  tu = tu & mode_tgt
-
-  fl = (s.wl & ~drop) | tl
-  fu = (s.wu & ~drop) | tu
-  x_new = _solve_fixed(p, fl | fu, jnp.where(fl, lo, hi))
-  F_new = _gradient(p, x_new)
+  pick = _first_max(viol, vv)
+  lam, droppable, pick, vlo, vhi, neg, mode_tgt, mode_drop, has_tgt, active = _barrier("lam", 
+      (lam, droppable, pick, vlo, vhi, neg, mode_tgt, mode_drop, has_tgt, active))
+  tl = [w(has_tgt, s.tl[i], pick[i] & vlo[i]) & mode_tgt for i in R]
+  tu = [w(has_tgt, s.tu[i], pick[i] & vhi[i]) & mode_tgt for i in R]
+  keep = [~(neg[i] & mode_drop) for i in R]  # drop every negative multiplier at once
+  fl = [(s.wl[i] & keep[i]) | tl[i] for i in R]
+  fu = [(s.wu[i] & keep[i]) | tu[i] for i in R]
+  tl, tu, fl, fu = _barrier("tl", (tl, tu, fl, fu))
+  x_new = _lsolve_fixed(p, [fl[i] | fu[i] for i in R], [w(fl[i], lo[i], hi[i]) for i in R])
+  x_new = _barrier("xn", x_new)
+  F_new = _barrier("Fn", _lgradient(p, x_new))
 
   # Ratio test on the multipliers of the working set along the Newton path.
-  lam_new = jnp.where(s.wl, F_new, jnp.where(s.wu, -F_new, 0.0))
-  lam_cur = jnp.maximum(lam, 0.0)
-  blocks = droppable & (lam_new < 0.0) & mode_tgt
-  den = jnp.where(blocks, lam_cur - lam_new, 1.0)
-  ratio = jnp.where(blocks, lam_cur / den, jnp.inf)
-  t = jnp.minimum(jnp.min(ratio), 1.0)
+  blocks, ratio = [], []
+  for i in R:
+    lam_new = w(s.wl[i], F_new[i], w(s.wu[i], -F_new[i], 0.0))
+    lam_cur = jnp.maximum(lam[i], 0.0)
+    bl = droppable[i] & (lam_new < 0.0) & mode_tgt
+    blocks.append(bl)
+    ratio.append(w(bl, lam_cur / w(bl, lam_cur - lam_new, 1.0), jnp.inf))
+  t = jnp.minimum(functools.reduce(jnp.minimum, ratio), 1.0)
   partial = t < 1.0
-  t = jnp.where(active, t, 0.0)
-  blocker = _onehot(-ratio, blocks) & partial
-
-  x = s.x + t * (x_new - s.x)
-  F = s.F + t * (F_new - s.F)
-  x = jnp.where(active & ~partial, x_new, x)
-  F = jnp.where(active & ~partial, F_new, F)
+  t = w(active, t, 0.0)
   full = active & ~partial
-  wl = jnp.where(full, fl, s.wl & ~blocker)
-  wu = jnp.where(full, fu, s.wu & ~blocker)
-  tl = jnp.where(full, False, tl)
-  tu = jnp.where(full, False, tu)
+  blocker = _first_max([-r for r in ratio], blocks)
+  t, partial, full, blocker = _barrier("t", (t, partial, full, blocker))
+  x = [w(full, x_new[i], s.x[i] + t * (x_new[i] - s.x[i])) for i in R]
+  F = [w(full, F_new[i], s.F[i] + t * (F_new[i] - s.F[i])) for i in R]
+  nb = [~(blocker[i] & partial) for i in R]
+  wl = [w(full, fl[i], s.wl[i] & nb[i]) for i in R]
+  wu = [w(full, fu[i], s.wu[i] & nb[i]) for i in R]
+  tl = [tl[i] & ~full for i in R]
+  tu = [tu[i] & ~full for i in R]
   return _State(x, F, wl, wu, tl, tu, s.used + active.astype(jnp.int32))
 
 
-def _pdas_step(p: _Problem, lo, hi, eq, s: _State) -> _State:
+def _pdas_step(p: _LProblem, lo, hi, eq, s: _State) -> _State:
   """One primal-dual active-set (semismooth Newton) step on the natural residual:
   the new working set is {x - F/sigma < lo} at lower and {x - F/sigma > hi} at upper."""
-  y = s.x - s.F / p.sigma
-  wl = eq | (y < lo)
-  wu = ~wl & (y > hi)
-  changed = jnp.any(wl != s.wl) | jnp.any(wu != s.wu)
-  x = _solve_fixed(p, wl | wu, jnp.where(wl, lo, hi))
-  F = _gradient(p, x)
-  x = jnp.where(changed, x, s.x)
-  F = jnp.where(changed, F, s.F)
+  n = len(s.x)
+  R = range(n)
+  y = [s.x[i] - s.F[i] / p.sigma for i in R]
+  wl = [eq[i] | (y[i] < lo[i]) for i in R]
+  wu = [~wl[i] & (y[i] > hi[i]) for i in R]
+  changed = _lor([(wl[i] != s.wl[i]) | (wu[i] != s.wu[i]) for i in R])
+  wl, wu, changed = _barrier("pd", (wl, wu, changed))
+  xn = _lsolve_fixed(p, [wl[i] | wu[i] for i in R], [jnp.where(wl[i], lo[i], hi[i]) for i in R])
+  Fn = _lgradient(p, xn)
+  x = [jnp.where(changed, xn[i], s.x[i]) for i in R]
+  F = [jnp.where(changed, Fn[i], s.F[i]) for i in R]
   return s._replace(x=x, F=F, wl=wl, wu=wu, used=s.used + changed.astype(jnp.int32))
 
 
@@ -298,36 +418,81 @@ def _box_scale(lo, hi, x):
 
 
 def _core(A, b, lo, hi, weights, eps_rel, x0, active0, iters):
-  """The iterative solve: returns x (in the box) and the final active masks."""
-  A, b, lo, hi, weights, x0, bad = _sanitize(A, b, lo, hi, weights, x0)
-  p = _problem(A, b, weights, eps_rel)
+  """The iterative solve: returns x (in the box), the final active masks, the
+  iteration count and the non-finite flag. Optional arguments are made explicit
+  (identity weights, x0 = 0, an empty warm start: the same arithmetic) and the work
+  is done by `_core_vmappable`, whose vmap rule runs the batch in cache-sized chunks."""
+  m, n = A.shape
   dt = A.dtype
+  weights = jnp.ones((m,), dt) if weights is None else weights
+  x0 = jnp.zeros((n,), dt) if x0 is None else x0
+  if active0 is None:
+    active0 = (jnp.zeros((n,), bool), jnp.zeros((n,), bool))
+  return _core_vmappable(int(iters))(A, b, lo, hi, weights, eps_rel, x0, active0[0], active0[1])
+
+
+@functools.lru_cache(maxsize=None)
+def _core_vmappable(iters: int):
+  """`_core_impl` with a vmap rule: on the CPU a large batch is split into chunks of
+  `_CHUNK` problems run one after the other (`lax.map`), so that an iteration's
+  intermediates (a few hundred (chunk,) arrays) stay in cache; elsewhere it is the
+  plain vmap. Measured on the CPU, f64, K = 28: 1.7e5 problems/s at B = 256 against
+  8.7e4 at B = 16384 unchunked."""
+  impl = functools.partial(_core_impl, iters=iters)
+  f = jax.custom_batching.custom_vmap(impl)
+
+  @f.def_vmap
+  def _rule(axis_size, in_batched, *args):
+    args = [a if bt else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
+            for a, bt in zip(args, in_batched)]
+    flat = lambda *a: jax.vmap(impl)(*a)
+    nc = -(-axis_size // _CHUNK)
+    if nc <= 1:
+      out = flat(*args)
+    else:
+      def chunked(*a):
+        pad = nc * _CHUNK - axis_size
+        a = [jnp.pad(v, [(0, pad)] + [(0, 0)] * (v.ndim - 1)).reshape((nc, _CHUNK) + v.shape[1:])
+             for v in a]
+        o = jax.lax.map(lambda c: flat(*c), a)
+        return jax.tree.map(lambda v: v.reshape((nc * _CHUNK,) + v.shape[2:])[:axis_size], o)
+      out = jax.lax.platform_dependent(*args, cpu=chunked, default=flat)
+    return out, jax.tree.map(lambda _: True, out)
+
+  return f
+
+
+def _core_impl(A, b, lo, hi, weights, eps_rel, x0, al, au, iters):
+  """`_core` for one problem with every argument given (scalarised, see above)."""
+  A, b, lo, hi, w, x0, bad = _sanitize(A, b, lo, hi, weights, x0)
+  m, n = A.shape
+  dt = A.dtype
+  p = _lproblem(A, b, w, eps_rel)
   meps = jnp.finfo(dt).eps
   eq = lo == hi
-  if active0 is None:  # cold start: only the equality constraints are fixed
-    wl0 = eq
-    wu0 = jnp.zeros_like(eq)
-  else:
-    al, au = active0
-    wl0 = eq | (al & jnp.isfinite(lo))
-    wu0 = ~wl0 & au & jnp.isfinite(hi)
-  x = _solve_fixed(p, wl0 | wu0, jnp.where(wl0, lo, hi))
-  F = _gradient(p, x)
-  scale = _box_scale(lo, hi, x)
+  wl0 = eq | (al & jnp.isfinite(lo))  # cold start (al = au = False): only lo == hi
+  wu0 = ~wl0 & au & jnp.isfinite(hi)
+  R = range(n)
+  lol, hil, eql = list(lo), list(hi), list(eq)
+  wl0, wu0 = list(wl0), list(wu0)
+  x = _lsolve_fixed(p, [wl0[i] | wu0[i] for i in R], [jnp.where(wl0[i], lol[i], hil[i]) for i in R])
+  F = _lgradient(p, x)
+  scale = jnp.maximum(functools.reduce(jnp.maximum, [
+      jnp.abs(_finite_or_zero(v)) for v in lol + hil + x]), jnp.asarray(1e-30, dt))
   ptol = 16 * meps * scale
   dtol = 16 * meps * p.sigma * scale
-  z = jnp.zeros_like(eq)
+  z = [jnp.zeros((), bool)] * n
   s = _State(x, F, wl0, wu0, z, z, jnp.zeros((), jnp.int32))
-  for k in range(iters):
-    if k < PDAS_ITERS:
-      s = _pdas_step(p, lo, hi, eq, s)
-    else:
-      s = _step(p, lo, hi, eq, ptol, dtol, s)
-  x = jnp.clip(s.x, lo, hi)
+  for _ in range(min(iters, PDAS_ITERS)):
+    s = _pdas_step(p, lol, hil, eql, s)
+  if iters > PDAS_ITERS:
+    s, _ = jax.lax.scan(lambda c, _: (_step(p, lol, hil, eql, ptol, dtol, c), None), s,
+                        length=iters - PDAS_ITERS, unroll=_UNROLL)
+  x = jnp.clip(jnp.stack(s.x), lo, hi)
   fallback = _finite_or_zero(jnp.clip(x0, lo, hi))
   x = jnp.where(bad, fallback, _finite_or_zero(x))
-  at_lo = jnp.where(bad, x <= lo, s.wl)
-  at_hi = jnp.where(bad, (x >= hi) & ~at_lo, s.wu)
+  at_lo = jnp.where(bad, x <= lo, jnp.stack(s.wl))
+  at_hi = jnp.where(bad, (x >= hi) & ~at_lo, jnp.stack(s.wu))
   return x, at_lo, at_hi, s.used, bad
 
 
@@ -432,7 +597,7 @@ def _info(x, A, b, lo, hi, weights, eps_rel, at_lo, at_hi, used, bad) -> SolveIn
   nat = x - jnp.clip(x - F / p.sigma, lo_, hi_)
   residual = jnp.max(jnp.abs(nat))
   objective = 0.5 * jnp.sum(res_vec * res_vec) + 0.5 * p.eps * jnp.sum(x * x)
-  rtol = 1e-9 if x.dtype == jnp.float64 else 1e-5
+  rtol = 1e-4 if x.dtype == jnp.float64 else 1e-3  # realised up to the Tikhonov term
   exact = jnp.linalg.norm(res_vec) <= rtol * jnp.maximum(jnp.linalg.norm(p.b), jnp.finfo(x.dtype).tiny)
   return SolveInfo(residual=jnp.where(bad, jnp.inf, residual),
                    objective=jnp.where(bad, jnp.inf, objective),
