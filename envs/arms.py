@@ -42,13 +42,11 @@ import os
 import sysconfig
 import xml.etree.ElementTree as ET
 
-import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 
 from envs import ibvs
-from envs.robots import Robot, kinematics, register_robot, robot_from_model
+from envs.robots import Robot, register_robot, robot_from_model
 from qpjax.errors import QpjaxError
 
 FOVY_DEG = float(np.degrees(2 * np.arctan(240.0 / 800.0)))  # f = 800 px at 480 px image height
@@ -322,8 +320,13 @@ def cube_under_camera(robot: Robot, q, cube_size: float = 0.05) -> np.ndarray:
   Raises:
     QpjaxError: the camera does not look down at the cube's top face from above.
   """
-  k = jax.jit(kinematics)(robot, jnp.asarray(q, float))
-  c, axis = np.asarray(k.cam_pos), np.asarray(k.cam_rot)[:, 2]
+  m = robot.mj_model
+  d = mujoco.MjData(m)
+  d.qpos[:] = np.asarray(q, float)
+  mujoco.mj_kinematics(m, d)
+  mujoco.mj_camlight(m, d)
+  c = np.array(d.cam_xpos[robot.camera])
+  axis = -d.cam_xmat[robot.camera].reshape(3, 3)[:, 2]  # MuJoCo cameras look along their -z
   if axis[2] > -0.2 or c[2] <= cube_size + 0.05:
     raise QpjaxError(f"robot {robot.name!r}: the camera at q does not look down at the floor "
                      f"(camera z = {c[2]:.3f} m, optical axis {axis.round(3).tolist()})")
