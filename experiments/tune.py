@@ -15,7 +15,7 @@ torque-limited MJX dynamic plant (bounds, solver and plant):
 Gradients by forward mode (`jax.jacfwd` over the 7 log-parameters, default) or reverse mode
 (`jax.value_and_grad`). Measured on 2 shared CPU cores, B = 4, T = 50, 5 substeps: forward (fast-compile
 options) compiles in ~160 s and runs in 2.6 s; reverse compiles in ~700 s with full optimisation (run 1.0 s)
-and > 5 min with the fast-compile options, so forward mode is the default. Then a held-out check on fresh episodes: tuned vs the conservative guess
+and ~320 s with the fast-compile options (run 1.5 s), so forward mode is the default. Then a held-out check on fresh episodes: tuned vs the conservative guess
 (data sheet x 0.5), the data sheet itself, and random search with the same number of episode evaluations.
 
 Episodes (a small deterministic generator, `make_episodes`): start near the home pose, target = the
@@ -56,10 +56,10 @@ class TuneConfig:
   """Static configuration of the objective (sizes, weights, plant)."""
 
   batch: int = 8            # training episodes per objective evaluation
-  T: int = 120              # control steps per episode
+  T: int = 150              # control steps per episode
   h: float = 0.01           # control period [s]
   n_substeps: int = 5       # physics steps per period (h / n_substeps <= 0.002 s)
-  lam: float = 4.0          # IBVS gain [1/s]
+  lam: float = 6.0          # IBVS gain [1/s]
   tol_px: float = 1.0       # success / convergence tolerance [px]
   w_cross: float = 10.0     # weight of the crossing penalty
   cross_ref: float = 0.01   # crossing scale [rad]
