@@ -282,6 +282,13 @@ def main(argv=None) -> int:
     traces.setdefault(case.name, {})[n] = tr
   total = time.time() - t_start
 
+  results["_meta"] = dict(total_wall_s=round(total, 1), controllers=names, steps_scale=args.steps,
+                          jax=jax.__version__, backend=jax.default_backend())
+  with open(os.path.join(args.out, "summary.json"), "w") as f:
+    json.dump(results, f, indent=1)
+  np.savez_compressed(os.path.join(args.out, "traces.npz"),
+                      **{f"{c}/{n}/{k}": v for c, d in traces.items() for n, t in d.items() for k, v in t.items()
+                         if isinstance(v, np.ndarray)})
   if not args.no_figures:
     for cname, trs in traces.items():
       fail = {n: results[cname]["controllers"][n]["fail_step"] for n in trs}
@@ -301,19 +308,12 @@ def main(argv=None) -> int:
                   "normalised position", hlines=(1.0, 0.8))
       if cname == "velocity_limits":
         fig_lines({n: t["dv"] for n, t in trs.items()}, p("velocity_error"),
-                  "8.2 |desired - achieved| image velocity", "[px/s]", xmax=min(300, len(t["dv"])))
+                  "8.2 |desired - achieved| image velocity", "[px/s]", xmax=min(300, len(next(iter(trs.values()))["dv"])))
       if cname.startswith("singularity"):
         v1 = float(robot.limits.v_max[0])
         ys = {n: t["qd"][:, 0] / v1 for n, t in trs.items()}
         fig_lines(ys, p("joint1_velocity"), title.split("(")[0] + ": joint 1", "normalised velocity",
                   hlines=(-1, 1), ylim=(-20, 20) if cname == "singularity_unlimited" else None)
-  results["_meta"] = dict(total_wall_s=round(total, 1), controllers=names, steps_scale=args.steps,
-                          jax=jax.__version__, backend=jax.default_backend())
-  with open(os.path.join(args.out, "summary.json"), "w") as f:
-    json.dump(results, f, indent=1)
-  np.savez_compressed(os.path.join(args.out, "traces.npz"),
-                      **{f"{c}/{n}/{k}": v for c, d in traces.items() for n, t in d.items() for k, v in t.items()
-                         if isinstance(v, np.ndarray)})
   # the table
   print(f"{'experiment':<22}{'controller':<18}{'ok':<4}{'fail@':>7}{'conv@':>7}{'max q4~':>9}{'hits':>6}"
         f"{'cross':>9}{'max|qd|/v':>11}")
