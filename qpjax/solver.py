@@ -51,6 +51,7 @@ from qpjax.errors import QpjaxError
 DEFAULT_EPS = 1e-6
 DEFAULT_ITERS = 28
 PDAS_ITERS = 2
+TOL_FACTOR = 16
 _BARRIERS = True
 _NO_BARRIER: set = set()  # barrier tags to disable (for experiments)
 _CHUNK = 256  # problems per chunk of a vmapped batch on the CPU
@@ -188,7 +189,7 @@ def _solve_fixed(p: _Problem, fixed, xb):
   m, n = p.A.shape
   free = ~fixed
   xb0 = jnp.where(fixed, xb, 0.0)
-  if m < n:
+  if _use_dual(m, n, p.A.dtype):
     Af = jnp.where(free[None, :], p.A, 0.0)
     r = p.A @ xb0 - p.b
     G = Af @ Af.T + p.eps * jnp.eye(m, dtype=p.A.dtype)
@@ -252,6 +253,14 @@ class _LProblem(NamedTuple):
   c: list | None  # n: -A^T b (only when m >= n)
 
 
+def _use_dual(m: int, n: int, dtype) -> bool:
+  """The m x m form when m < n in float64. float32 always uses the masked n x n normal
+  equations: when fewer variables are free than there are rows, G = A_F A_F^T + eps I
+  has eigenvalues ~eps (cond ~1e6), beyond float32, while the n x n Cholesky stays
+  backward stable (measured: the m x m form left ~50 % of Gaussian problems above 1e-4)."""
+  return m < n and jnp.dtype(dtype) == jnp.float64
+
+
 def _lproblem(A, b, w, eps_rel) -> _LProblem:
   m, n = A.shape
   Al = [[w[i] * A[i, k] for k in range(n)] for i in range(m)]
@@ -260,7 +269,7 @@ def _lproblem(A, b, w, eps_rel) -> _LProblem:
   floor = jnp.asarray(1e-30 if A.dtype == jnp.float64 else 1e-20, A.dtype)
   eps = eps_rel * jnp.maximum(fro2, floor)
   H = c = None
-  if m >= n:
+  if not _use_dual(m, n, A.dtype):
     H = [[functools.reduce(jnp.add, [Al[r][i] * Al[r][j] for r in range(m)]) + (eps if i == j else 0.0)
           for j in range(i + 1)] for i in range(n)]
     c = [-functools.reduce(jnp.add, [Al[r][k] * bl[r] for r in range(m)]) for k in range(n)]
@@ -282,7 +291,7 @@ def _lsolve_fixed(p: _LProblem, fixed, xb):
   """`_solve_fixed`, scalarised: minimise with x_i = xb_i for fixed i, rest free."""
   m, n = len(p.A), len(fixed)
   xb0 = [jnp.where(fixed[k], xb[k], 0.0) for k in range(n)]
-  if m < n:
+  if p.H is None:
     Af = [[jnp.where(fixed[k], 0.0, p.A[i][k]) for k in range(n)] for i in range(m)]
     r = _barrier("r", [_dot(p.A[i], xb0) - p.b[i] for i in range(m)])
     g = _barrier("g", [[_dot(Af[i], Af[j]) + (p.eps if i == j else 0.0) for j in range(i + 1)]
@@ -479,8 +488,11 @@ def _core_impl(A, b, lo, hi, weights, eps_rel, x0, al, au, iters):
   F = _lgradient(p, x)
   scale = jnp.maximum(functools.reduce(jnp.maximum, [
       jnp.abs(_finite_or_zero(v)) for v in lol + hil + x]), jnp.asarray(1e-30, dt))
-  ptol = 16 * meps * scale
-  dtol = 16 * meps * p.sigma * scale
+  # Tolerances at the rounding level of x and of F = A^T(Ax - b) + eps x: the error of F
+  # grows with ||A|| (||A|| ||x|| + ||b||), not only with sigma ||x||.
+  bnorm = jnp.sqrt(functools.reduce(jnp.add, [v * v for v in p.b]))
+  ptol = TOL_FACTOR * meps * scale
+  dtol = TOL_FACTOR * meps * jnp.sqrt(p.sigma) * (jnp.sqrt(p.sigma) * scale + bnorm)
   z = [jnp.zeros((), bool)] * n
   s = _State(x, F, wl0, wu0, z, z, jnp.zeros((), jnp.int32))
   for _ in range(min(iters, PDAS_ITERS)):

@@ -71,12 +71,14 @@ def test_float32_accuracy(problems):
   lo32, hi32 = np.float32(lo[sl]), np.float32(hi[sl])
   assert x.dtype == np.float64 and np.all(np.isfinite(x))
   assert np.all((x >= lo32) & (x <= hi32))
-  rel = np.asarray(info.residual) / scale_of(lo[sl], hi[sl], x)
+  # The residual of the float32 answer, evaluated in float64 on the float32-rounded data.
+  d32 = [np.asarray(np.float32(v), np.float64) for v in (A[sl], b[sl], lo[sl], hi[sl])]
+  res = np.asarray(jax.vmap(qpjax.natural_residual)(*d32, x))
+  rel = res / scale_of(d32[2], d32[3], x)
   q50, q99 = np.quantile(rel, [0.5, 0.99])
-  print(f"\nfloat32 scaled residual: median {q50:.2e}, 99% {q99:.2e}, max {rel.max():.2e}")
-  # Measured (documented in README): float32 reaches ~1e-5 of the box scale for the median
-  # problem but only ~60 % reach 1e-4 (rank-deficient m x m systems at cond ~1e6).
-  assert q50 < 1e-4
+  print(f"\nfloat32 scaled residual (f64 evaluation): median {q50:.2e}, 99% {q99:.2e}, "
+        f"max {rel.max():.2e}, below 1e-4: {np.mean(rel < 1e-4):.4f}")
+  assert q50 < 1e-5 and q99 < 1e-3
 
 
 def test_warm_start_from_solution_active_set(problems, solved):
