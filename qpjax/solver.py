@@ -421,11 +421,6 @@ def _finite_or_zero(x):
   return jnp.where(jnp.isfinite(x), x, 0.0)
 
 
-def _box_scale(lo, hi, x):
-  return jnp.maximum(jnp.max(jnp.abs(_finite_or_zero(jnp.stack([lo, hi, x])))),
-                     jnp.asarray(1e-30, x.dtype))
-
-
 def _core(A, b, lo, hi, weights, eps_rel, x0, active0, iters):
   """The iterative solve: returns x (in the box), the final active masks, the
   iteration count and the non-finite flag. Optional arguments are made explicit
