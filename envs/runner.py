@@ -11,7 +11,9 @@ runs the cube scene (`envs.ibvs`) on a plant (`envs.plants`). One control step, 
    with `latency` on, the controller gets the previous step's measurement (the first step: the current);
 3. the task uses the controller's models: f_est = f * focal_scale, Z_est = Z * depth_scale;
    A = L_s(s_meas, Z_est, f_est) V J, b = -lam (s_meas - s*)   (SPEC section 5);
-4. qd = controller(limits_est, q, qd_prev_cmd, A, b, h, J=J);
+4. qd = controller(limits_est, q, qd_prev_cmd, A, b, h, J=J), where limits_est is the episode's estimate
+   `ep.limits`, or, with a `limits_model`, `limits_model(ep.limits, plant_state, plant_params)` evaluated
+   at the current state (e.g. configuration-dependent acceleration limits, `envs.dynamics.torque_limits_model`);
 5. the plant executes qd for h seconds against the TRUE limits.
 
 Every per-episode quantity is a traced leaf of `Episode` (vmappable, differentiable where it makes
@@ -92,6 +94,9 @@ class Metrics(NamedTuple):
     out_of_image: () int32, steps (0..T) with a point outside the image or behind the camera.
     nonfinite: () int32, steps with a non-finite command, feature or position.
     fallbacks: () int32, steps at which the controller reported `info.fallback`.
+    track_error: (n,) max over steps of |qd_real - qd_cmd| [rad/s]: the realised velocity at the end of the
+      period vs the command (kinematic plant: the clipping by the true limits and stops; dynamic plant:
+      the servo's lag and torque saturation).
   """
 
   success: jax.Array
@@ -110,6 +115,7 @@ class Metrics(NamedTuple):
   out_of_image: jax.Array
   nonfinite: jax.Array
   fallbacks: jax.Array
+  track_error: jax.Array
 
 
 class Trace(NamedTuple):
@@ -222,10 +228,15 @@ class _Carry(NamedTuple):
   out: jax.Array
   nonfinite: jax.Array
   fallbacks: jax.Array
+  track: jax.Array
+
+
+LimitsModel = Callable[[JointLimits, Any, PlantParams], JointLimits]
 
 
 def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: int, plant: Plant | None = None,
-                tol_px: float = 1.0, stride: int = 0) -> tuple[Metrics, Trace | None]:
+                tol_px: float = 1.0, stride: int = 0,
+                limits_model: LimitsModel | None = None) -> tuple[Metrics, Trace | None]:
   """Run one episode of T control steps (jittable; vmap over `ep` for a batch).
 
   Args:
@@ -236,6 +247,8 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
     plant: a `Plant` (default: kinematic, ramp integration).
     tol_px: success tolerance on the feature error [px] (static).
     stride: 0 = no traces; else record every `stride`-th step (T must be a multiple of stride).
+    limits_model: optional `(limits_est, plant_state, plant_params) -> JointLimits`, the limits the
+      controller gets at each step (state-dependent estimates); default: `ep.limits` every step.
 
   Returns:
     (Metrics, Trace or None).
@@ -266,7 +279,8 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
     s_used = jnp.where(ep.latency > 0.5, c.s_prev, s_meas)
     A, b = ibvs.task(scene, obs, ep.s_star, s=s_used, Z_est=obs.Z * ep.depth_scale,
                      f_est=scene.f * ep.focal_scale, lam=ep.lam)
-    qd, info = controller(ep.limits, q, c.qd_cmd, A, b, h, J=obs.kin.jac)
+    lim_est = ep.limits if limits_model is None else limits_model(ep.limits, c.plant, params)
+    qd, info = controller(lim_est, q, c.qd_cmd, A, b, h, J=obs.kin.jac)
     pstate, ev = plant.step(c.plant, qd, h, params)
 
     err, dev, vis = image_terms(obs)
@@ -284,7 +298,8 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
         dev_max=jnp.maximum(c.dev_max, dev), dev_sum=c.dev_sum + dev,
         out=c.out + (~vis).astype(jnp.int32),
         nonfinite=c.nonfinite + (~finite).astype(jnp.int32),
-        fallbacks=c.fallbacks + jnp.asarray(info.fallback).astype(jnp.int32))
+        fallbacks=c.fallbacks + jnp.asarray(info.fallback).astype(jnp.int32),
+        track=jnp.maximum(c.track, jnp.abs(pstate.qd - qd)))
     return c, Trace(q=q, qd=qd, s=obs.s, err=err)
 
   zn = jnp.zeros(n, dtype=s0.dtype)
@@ -292,7 +307,7 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
               conv_step=jnp.asarray(T + 1, jnp.int32), sq_err=jnp.zeros((), s0.dtype),
               hits=jnp.zeros(n, jnp.int32), worst=zn, cross_sum=jnp.zeros((), s0.dtype), vviol=zn, aviol=zn,
               dev_max=jnp.zeros(k, s0.dtype), dev_sum=jnp.zeros(k, s0.dtype), out=jnp.zeros((), jnp.int32),
-              nonfinite=jnp.zeros((), jnp.int32), fallbacks=jnp.zeros((), jnp.int32))
+              nonfinite=jnp.zeros((), jnp.int32), fallbacks=jnp.zeros((), jnp.int32), track=zn)
   ts = jnp.arange(T, dtype=jnp.int32)
   if stride:
     def chunk(c, tt):
@@ -314,15 +329,17 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
       vel_violation=jnp.maximum(c.vviol, 0.0), acc_violation=jnp.maximum(c.aviol, 0.0),
       line_dev_max=jnp.maximum(c.dev_max, dev_T), line_dev_mean=(c.dev_sum + dev_T) / (T + 1),
       out_of_image=c.out + (~vis_T).astype(jnp.int32), nonfinite=c.nonfinite + (~finite_T).astype(jnp.int32),
-      fallbacks=c.fallbacks)
+      fallbacks=c.fallbacks, track_error=c.track)
   return metrics, trace
 
 
 def make_runner(scene: ibvs.IbvsScene, controller: Callable, *, T: int, plant: Plant | None = None,
-                tol_px: float = 1.0, stride: int = 0, batched: bool = True) -> Callable[[Episode], tuple]:
+                tol_px: float = 1.0, stride: int = 0, batched: bool = True,
+                limits_model: LimitsModel | None = None) -> Callable[[Episode], tuple]:
   """A jitted `episodes -> (Metrics, Trace | None)`; vmapped over a leading batch axis when `batched`.
 
   Compile once per (T, batch shape); reuse the returned function.
   """
-  fn = functools.partial(run_episode, scene, controller, T=T, plant=plant, tol_px=tol_px, stride=stride)
+  fn = functools.partial(run_episode, scene, controller, T=T, plant=plant, tol_px=tol_px, stride=stride,
+                         limits_model=limits_model)
   return jax.jit(jax.vmap(fn) if batched else fn)

@@ -20,7 +20,12 @@ Per episode (the ranges are the leaves of `SamplingConfig`):
   (one ratio per episode, all joints; a_min scaled alike). The controller gets the robot's data-sheet
   estimates (`robot.limits`); the plant gets the scaled TRUE limits. Ratio 1 = exact estimates;
 * payload ~ U(0, payload_max) [kg] (used by the dynamic plant);
-* control period h ~ U(h_min, h_max) [s]; IBVS gain lam (fixed).
+* control period h ~ U(h_min, h_max) [s]; IBVS gain lam (fixed);
+* blocking position limit ~ Bernoulli(block_prob): of joints 1-4 the one that moves most from q0 to q_target
+  gets its position limit (true and estimated alike) on the target side at the fraction U(block_min,
+  block_max) of the way, so the controller has to brake at a limit and the target is out of reach for
+  that joint (the best executable motion is what is measured). block_prob = 0 (the default) keeps the data
+  sheet's limits.
 
 `SamplingConfig` is a pytree (all numeric fields traced; `n_candidates` static), so a sweep can vmap or
 differentiate over it; `make_config(**overrides)` validates concrete values and raises `QpjaxError`
@@ -56,6 +61,8 @@ class SamplingConfig:
     noise_max: () max feature-noise std [px]; latency_prob: () probability of one-step latency.
     accel_ratio_min, accel_ratio_max: () range of true / estimated acceleration limits (log-uniform).
     payload_max: () [kg]; h_min, h_max: () control period range [s]; lam: () IBVS gain [1/s].
+    block_prob: () probability of a blocking position limit; block_min, block_max: () its position as a
+      fraction of the blocked joint's way from q0 to q_target.
     n_candidates: draws per configuration for the feasibility filter (static).
   """
 
@@ -75,13 +82,17 @@ class SamplingConfig:
   h_min: jax.Array
   h_max: jax.Array
   lam: jax.Array
+  block_prob: jax.Array
+  block_min: jax.Array
+  block_max: jax.Array
   n_candidates: int = dataclasses.field(default=16, metadata=dict(static=True))
 
 
 DEFAULTS = dict(start_std=0.1, target_std=0.1, q_margin=0.05, margin_px=40.0, z_min=0.15,
                 focal_err=0.1, depth_err=0.5, noise_max=1.0, latency_prob=0.5,
                 accel_ratio_min=0.5, accel_ratio_max=2.0, payload_max=5.0, h_min=0.01, h_max=0.02, lam=4.0,
-                n_candidates=16)
+                block_prob=0.0, block_min=0.3, block_max=0.7, n_candidates=16)
+BLOCK_JOINTS = 4  # a blocking limit goes on one of the first 4 (big) joints
 
 FIELDS = tuple(f.name for f in dataclasses.fields(SamplingConfig))
 
@@ -106,8 +117,12 @@ def make_config(q_home=ibvs.HOME_Q, **overrides) -> SamplingConfig:
       raise QpjaxError(f"SamplingConfig: {name} must be >= 0, got {v[name]!r}")
   if not v["focal_err"] < 1:
     raise QpjaxError(f"SamplingConfig: focal_err must be < 1, got {v['focal_err']!r}")
-  if not 0 <= v["latency_prob"] <= 1:
-    raise QpjaxError(f"SamplingConfig: latency_prob must be in [0, 1], got {v['latency_prob']!r}")
+  for name in ("latency_prob", "block_prob"):
+    if not 0 <= v[name] <= 1:
+      raise QpjaxError(f"SamplingConfig: {name} must be in [0, 1], got {v[name]!r}")
+  if not 0 < v["block_min"] <= v["block_max"] < 1:
+    raise QpjaxError(f"SamplingConfig: need 0 < block_min <= block_max < 1, got {v['block_min']!r}, "
+                     f"{v['block_max']!r}")
   for lo, hi in (("accel_ratio_min", "accel_ratio_max"), ("h_min", "h_max")):
     if not 0 < v[lo] <= v[hi]:
       raise QpjaxError(f"SamplingConfig: need 0 < {lo} <= {hi}, got {v[lo]!r}, {v[hi]!r}")
@@ -135,6 +150,8 @@ class Factors(NamedTuple):
 
   focal_scale, depth_scale, noise_std [px], latency (0/1), accel_ratio, payload [kg], h [s]: as in `Episode`;
   start_err: () initial feature error max_i |s_i(q0) - s*_i| [px];
+  block: () int32, the joint (0-based) with a blocking position limit, -1 if none;
+  q_target: (n,) the target configuration (s* = s(q_target));
   start_fallback, target_fallback: () bool, no random draw was feasible and q_home was used.
   """
 
@@ -146,6 +163,8 @@ class Factors(NamedTuple):
   payload: jax.Array
   h: jax.Array
   start_err: jax.Array
+  block: jax.Array
+  q_target: jax.Array
   start_fallback: jax.Array
   target_fallback: jax.Array
 
@@ -169,7 +188,7 @@ def sample_one(scene: ibvs.IbvsScene, cfg: SamplingConfig, key: jax.Array, index
   lim: JointLimits = scene.robot.limits
   n, K = scene.robot.n, cfg.n_candidates
   k = jax.random.fold_in(key, index)
-  ks = jax.random.split(k, 10)
+  ks = jax.random.split(k, 13)
   lo, hi = lim.q_min + cfg.q_margin, lim.q_max - cfg.q_margin
   home = jnp.clip(cfg.q_home, lo, hi)
 
@@ -184,6 +203,7 @@ def sample_one(scene: ibvs.IbvsScene, cfg: SamplingConfig, key: jax.Array, index
   i1 = jnp.argmax(ok[K:])
   q0, s0 = cands[i0], feats[i0]
   s_star = feats[K + i1]
+  q_target = cands[K + i1]
 
   focal_scale = jax.random.uniform(ks[2], (), minval=1.0 - cfg.focal_err, maxval=1.0 + cfg.focal_err)
   depth_scale = _log_uniform(ks[3], 1.0 / (1.0 + cfg.depth_err), 1.0 + cfg.depth_err)
@@ -194,7 +214,16 @@ def sample_one(scene: ibvs.IbvsScene, cfg: SamplingConfig, key: jax.Array, index
   h = jax.random.uniform(ks[8], (), minval=cfg.h_min, maxval=cfg.h_max)
 
   dt = q0.dtype
-  est = JointLimits(q_min=lim.q_min.astype(dt), q_max=lim.q_max.astype(dt), v_max=lim.v_max.astype(dt),
+  # blocking limit: the big joint that moves most, on its way to the target
+  way = q_target - q0
+  jb = jnp.argmax(jnp.abs(way[:BLOCK_JOINTS]))
+  frac = jax.random.uniform(ks[10], (), minval=cfg.block_min, maxval=cfg.block_max)
+  blocked = jax.random.bernoulli(ks[11], cfg.block_prob) & (jnp.abs(way[jb]) > 1e-6)
+  at = jnp.arange(n) == jb
+  mid = q0 + frac * way
+  q_min = jnp.where(blocked & at & (way < 0), mid, lim.q_min.astype(dt))
+  q_max = jnp.where(blocked & at & (way > 0), mid, lim.q_max.astype(dt))
+  est = JointLimits(q_min=q_min, q_max=q_max, v_max=lim.v_max.astype(dt),
                     a_max=lim.a_max.astype(dt), a_min=lim.a_min.astype(dt))
   true = JointLimits(q_min=est.q_min, q_max=est.q_max, v_max=est.v_max, a_max=est.a_max * ratio,
                      a_min=est.a_min * ratio)
@@ -205,6 +234,7 @@ def sample_one(scene: ibvs.IbvsScene, cfg: SamplingConfig, key: jax.Array, index
   start_err = jnp.max(jnp.sqrt(jnp.sum(d * d, -1)))
   fac = Factors(focal_scale=focal_scale, depth_scale=depth_scale, noise_std=noise_std, latency=latency,
                 accel_ratio=ratio, payload=payload, h=h, start_err=start_err,
+                block=jnp.where(blocked, jb, -1).astype(jnp.int32), q_target=q_target,
                 start_fallback=~jnp.any(ok[:K - 1]), target_fallback=~jnp.any(ok[K:2 * K - 1]))
   return ep, fac
 

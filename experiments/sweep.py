@@ -10,6 +10,11 @@ Episodes come from `envs.sampling` (start / target configuration, focal-length e
 error, feature noise, one-step latency, true / estimated acceleration limits, payload, control period);
 episode i depends only on (--seed, i). The runner is `envs.runner.run_episode` (jit + vmap + scan).
 
+Controller names are keys of `qpjax.CONTROLLERS`, optionally with a limits model: "qp@torque" runs the QP
+controller with configuration-dependent acceleration limits (the torque-feasible box at the current state,
+`envs.dynamics.LIMITS_MODELS`: torque, torque80 / torque50 = 0.8 / 0.5 x the box, torque_cap = the box
+capped by the constant estimate) on the same episodes as "qp" with the constant estimates.
+
 Chunked and resumable: the episodes are processed in chunks of --chunk; each chunk's per-episode metrics
 are written atomically (temp file + os.replace) to OUT/chunks/<controller>/chunk_00012.npz. A restarted
 run skips the chunks that exist, so an interrupted and resumed sweep equals an uninterrupted one.
@@ -51,7 +56,8 @@ DEFAULTS = dict(episodes=512, steps=150, chunk=256, plant="kinematic", substeps=
                 float32=False, cache_dir=os.path.expanduser("~/.cache/qpjax/xla"), compile_workers=2,
                 max_chunks=0, distributed=False, sampling={})
 
-FACTORS = ("accel_ratio", "depth_scale", "focal_scale", "noise_std", "latency", "payload", "h", "start_err")
+FACTORS = ("accel_ratio", "depth_scale", "focal_scale", "noise_std", "latency", "payload", "h", "start_err",
+           "block")
 STAMP_KEYS = ("episodes", "steps", "chunk", "plant", "substeps", "seed", "tol_px", "float32")
 
 
@@ -154,10 +160,14 @@ def run(args: argparse.Namespace) -> dict:
   from envs import ibvs, plants, runner, sampling, sharding
   from qpjax.errors import QpjaxError
 
+  from envs import dynamics
   names = [c for c in args.controllers.split(",") if c]
-  bad = [c for c in names if c not in qpjax.CONTROLLERS]
+  split = {c: (c.split("@", 1) + [None])[:2] for c in names}
+  bad = [c for c, (ctrl, lm) in split.items()
+         if ctrl not in qpjax.CONTROLLERS or (lm is not None and lm not in dynamics.LIMITS_MODELS)]
   if bad or not names:
-    raise QpjaxError(f"unknown controller(s) {bad}; known: {sorted(qpjax.CONTROLLERS)}")
+    raise QpjaxError(f"unknown controller(s) {bad}; known: {sorted(qpjax.CONTROLLERS)}, optionally "
+                     f"'@' + a limits model of {sorted(dynamics.LIMITS_MODELS)}")
   scene = ibvs.make_ibvs_scene()
   cfg = sampling.make_config(**args.sampling)
   sampling.check_config(scene, cfg)
@@ -187,7 +197,8 @@ def run(args: argparse.Namespace) -> dict:
   sampler = sharding.shard_batched(lambda k, idx: sampling.sample_episodes(scene, cfg, k, idx), mesh,
                                    n_replicated=1)
   runners = {n: sharding.shard_batched(jax.vmap(functools.partial(
-      runner.run_episode, scene, qpjax.CONTROLLERS[n], T=args.steps, plant=plant, tol_px=args.tol_px)), mesh)
+      runner.run_episode, scene, qpjax.CONTROLLERS[split[n][0]], T=args.steps, plant=plant, tol_px=args.tol_px,
+      limits_model=None if split[n][1] is None else dynamics.make_limits_model(scene.robot, split[n][1]))), mesh)
       for n in names}
 
   n_chunks = -(-args.episodes // args.chunk)
@@ -292,7 +303,8 @@ def episode_table(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
   m = lambda k: data[f"m_{k}"]
   cols = {"index": data["index"]}
   for k in FACTORS + ("start_fallback", "target_fallback"):
-    cols[k] = data[f"f_{k}"]
+    if f"f_{k}" in data:  # older chunks lack newer factors
+      cols[k] = data[f"f_{k}"]
   cols.update(success=m("success"), converged=m("converged"), conv_step=m("conv_step"),
               conv_time=m("conv_time"), final_err=m("final_err"), mean_sq_err=m("mean_sq_err"),
               limit_hits=m("limit_hits").sum(-1), worst_crossing=m("worst_crossing").max(-1),
@@ -300,6 +312,8 @@ def episode_table(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
               acc_violation=m("acc_violation").max(-1), line_dev_max=m("line_dev_max").max(-1),
               line_dev_mean=m("line_dev_mean").mean(-1), out_of_image=m("out_of_image"),
               nonfinite=m("nonfinite"), fallbacks=m("fallbacks"))
+  if "m_track_error" in data:  # chunks written before the metric existed lack it
+    cols["track_error"] = m("track_error").max(-1)
   return cols
 
 
@@ -327,7 +341,12 @@ def summarize(cols: dict[str, np.ndarray]) -> dict:
       out_of_image_episodes=int((cols["out_of_image"] > 0).sum()),
       fallback_steps=int(cols["fallbacks"].sum()),
       median_line_dev_max_px=float(np.median(cols["line_dev_max"])) if n else None,
-      median_final_err_px=float(np.median(cols["final_err"])) if n else None)
+      median_final_err_px=float(np.median(cols["final_err"])) if n else None,
+      median_track_error=float(np.median(cols["track_error"])) if n and "track_error" in cols else None,
+      p99_track_error=float(np.quantile(cols["track_error"], 0.99)) if n and "track_error" in cols else None,
+      blocked_episodes=int((cols["block"] >= 0).sum()) if "block" in cols else 0,
+      blocked_success=(float(cols["success"][cols["block"] >= 0].mean())
+                       if "block" in cols and (cols["block"] >= 0).any() else None))
 
 
 def _bins(x: np.ndarray, nb: int = 8):
@@ -352,8 +371,10 @@ def _plots(out: str, tables: dict[str, dict]) -> list[str]:
   labels = dict(accel_ratio="true / estimated acceleration limit", depth_scale="depth estimate / true depth",
                 focal_scale="focal estimate / true focal length", noise_std="feature noise std [px]",
                 latency="one-step latency (0/1)", payload="payload [kg]", h="control period [s]",
-                start_err="initial feature error [px]")
+                start_err="initial feature error [px]", block="blocked joint (-1: none)")
   for fac in FACTORS:
+    if not all(fac in cols for cols in tables.values()):
+      continue
     fig, ax = plt.subplots(figsize=(5, 3.5))
     for name, cols in tables.items():
       xs, ys, lo, hi = [], [], [], []
@@ -385,6 +406,10 @@ def _plots(out: str, tables: dict[str, dict]) -> list[str]:
   plt.close(fig)
   files.append("conv_time_hist.png")
   return files
+
+
+def _fmt(x, spec=".3g") -> str:
+  return "-" if x is None else format(x, spec)
 
 
 def write_report(out: str, controllers=None, n_episodes: int | None = None) -> dict:
@@ -425,8 +450,9 @@ def write_report(out: str, controllers=None, n_episodes: int | None = None) -> d
            ""]
   md += ["| controller | episodes | success [95% CI] | median conv. time [s] | limit-hit episodes | "
          "crossing episodes (max [rad]) | vel. viol. episodes (max) | acc. viol. episodes (max) | "
-         "non-finite episodes | out-of-image episodes | episodes/s |",
-         "|---|---|---|---|---|---|---|---|---|---|---|"]
+         "non-finite episodes | out-of-image episodes | blocked: episodes (success) | "
+         "track error median / p99 [rad/s] | episodes/s |",
+         "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
   for n, s in summary.items():
     eps = (timing.get(n) or {}).get("episodes_per_s")
     mct = s["median_conv_time_s"]
@@ -435,7 +461,9 @@ def write_report(out: str, controllers=None, n_episodes: int | None = None) -> d
               f"{s['limit_hit_episodes']} | {s['crossing_episodes']} ({s['worst_crossing_max_rad']:.3g}) | "
               f"{s['vel_violation_episodes']} ({s['vel_violation_max']:.3g}) | "
               f"{s['acc_violation_episodes']} ({s['acc_violation_max']:.3g}) | {s['nonfinite_episodes']} | "
-              f"{s['out_of_image_episodes']} | {'-' if eps is None else f'{eps:.0f}'} |")
+              f"{s['out_of_image_episodes']} | {s['blocked_episodes']} ({_fmt(s['blocked_success'])}) | "
+              f"{_fmt(s['median_track_error'])} / {_fmt(s['p99_track_error'])} | "
+              f"{'-' if eps is None else f'{eps:.0f}'} |")
   if n_episodes is not None and any(s["episodes"] != n_episodes for s in summary.values()):
     md += ["", f"Incomplete: some controllers have fewer than {n_episodes} episodes."]
   if timing.get("_devices"):
@@ -443,7 +471,11 @@ def write_report(out: str, controllers=None, n_episodes: int | None = None) -> d
            "(episodes/s: run time only, compile excluded; see timing.json)."]
   md += ["", "Plots: " + ", ".join(f"[{p}]({p})" for p in plots), "",
          "Violations count episodes above 1e-9. Limit hits: steps at/over a true position limit (kinematic "
-         "plant: stopped there); crossings: how far past it the command would have gone."]
+         "plant: stopped there); crossings: how far past it the command would have gone (kinematic) or went "
+         "(dynamic). Blocked: episodes with a blocking position limit on the way to the target (success is "
+         "then often impossible). Track error: max over steps and joints of |realised - commanded velocity| "
+         "at the end of a period. 'ctrl@model': the controller with a configuration-dependent acceleration "
+         "limits model (envs.dynamics.LIMITS_MODELS)."]
   _atomic_write_text(os.path.join(out, "report.md"), "\n".join(md) + "\n")
   return summary
 

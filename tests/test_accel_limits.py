@@ -164,3 +164,34 @@ def test_gradient_and_use_in_bounds(robot, states):
   vlo, vhi, _ = jax.jit(velocity_bounds)(lim, jnp.asarray(q * 0.5), jnp.zeros(7), 0.01)
   assert np.all(np.asarray(vhi) <= 0.01 * np.asarray(lim.a_max) + 1e-12)
   assert np.all(np.asarray(vlo) >= 0.01 * np.asarray(lim.a_min) - 1e-12)
+
+
+def test_torque_limits_model(robot, states):
+  """The runner's limits model: the box at the plant state with the payload (MuJoCo C terms), every corner
+  within the torque limits; scale multiplies it; cap never loosens the constant estimate."""
+  from envs.plants import PlantParams, PlantState
+  from envs.robots import with_payload
+
+  payload = 3.0
+  tau = np.asarray(robot.torque_limits)
+  fns = {k: jax.jit(dynamics.torque_limits_model(robot, **kw)) for k, kw in
+         dict(full=dict(), half=dict(scale=0.5), cap=dict(cap=True)).items()}
+  lim = robot.limits
+  for q, qd, _, _ in states[:5]:
+    st = PlantState(q=jnp.asarray(q), qd=jnp.asarray(qd))
+    pp = PlantParams(limits=lim, payload=jnp.asarray(payload))
+    out = {k: f(lim, st, pp) for k, f in fns.items()}
+    M, c = dynamics.mass_and_bias(robot, jnp.asarray(q), jnp.asarray(qd), model=with_payload(robot, payload))
+    lo, hi = box_torque_range(M, c, out["full"].a_min, out["full"].a_max)
+    ok = ~np.asarray(torque_accel_box(M, c, jnp.asarray(tau))[2].floored)
+    assert np.all((np.asarray(hi) <= tau * (1 + 1e-9) + 1e-9)[ok]) and np.all((np.asarray(lo) >= -tau * (1 + 1e-9) - 1e-9)[ok])
+    np.testing.assert_allclose(out["half"].a_max, 0.5 * np.asarray(out["full"].a_max), rtol=1e-12)
+    np.testing.assert_allclose(out["half"].a_min, 0.5 * np.asarray(out["full"].a_min), rtol=1e-12)
+    assert np.all(np.asarray(out["cap"].a_max) <= np.asarray(lim.a_max)) and np.all(
+        np.asarray(out["cap"].a_min) >= np.asarray(lim.a_min))
+    np.testing.assert_allclose(out["cap"].a_max, np.minimum(out["full"].a_max, lim.a_max))
+    np.testing.assert_array_equal(out["full"].q_max, lim.q_max)  # positions / velocities untouched
+  with pytest.raises(QpjaxError, match="scale"):
+    dynamics.torque_limits_model(robot, scale=0.0)
+  with pytest.raises(QpjaxError, match="limits model"):
+    dynamics.make_limits_model(robot, "bogus")

@@ -114,3 +114,29 @@ def test_validation(scene):
   with pytest.raises(QpjaxError, match="stride"):
     runner.run_episode(scene, pinv_controller, runner.episode_at(runner.stack_episodes(
         [runner.make_episode(scene, home, s_star=np.zeros(4))]), 0), T=7, stride=3)
+
+
+def rate_controller(limits, q, qd_prev, A, b, h, *, J=None):
+  """Stand-in that reveals the limits it was given: qd = 1e-3 * a_max (a constant, tiny command)."""
+  del q, qd_prev, A, b, h, J
+  return 1e-3 * limits.a_max, Info(fallback=jnp.array(False))
+
+
+def test_limits_model_hook(scene, episodes):
+  """With a limits_model the controller gets its limits at every step (here 2 x a_max), and the runner
+  reports the velocity tracking error (kinematic plant: the command is followed exactly)."""
+  seen = []
+
+  def model(limits, state, params):
+    seen.append(type(state).__name__)
+    return limits.replace(a_max=2.0 * limits.a_max)
+
+  ep = runner.episode_at(episodes, 0)
+  T2 = 5
+  m0, tr0 = runner.make_runner(scene, rate_controller, T=T2, stride=1, batched=False)(ep)
+  m1, tr1 = runner.make_runner(scene, rate_controller, T=T2, stride=1, batched=False, limits_model=model)(ep)
+  assert seen == ["PlantState"]  # traced once, with the plant state
+  a = np.asarray(ep.limits.a_max)
+  np.testing.assert_allclose(np.asarray(tr0.qd), np.broadcast_to(1e-3 * a, (T2, 7)))
+  np.testing.assert_allclose(np.asarray(tr1.qd), np.broadcast_to(2e-3 * a, (T2, 7)))
+  np.testing.assert_allclose(np.asarray(m1.track_error), 0.0, atol=1e-12)

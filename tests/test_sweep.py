@@ -206,3 +206,36 @@ def test_cli_config_file(tmp_path):
   assert a.controllers == sweep.DEFAULTS["controllers"]
   with pytest.raises(SystemExit):
     sweep.parse_args(["--help"])
+
+
+def test_sampling_blocking_limit(scene):
+  """block_prob = 1: every episode has one of joints 1-4 limited (true = estimated) between q0 and the
+  target, on the target side, at block_min..block_max of the way; every other limit is the data sheet's."""
+  cfg_b = sampling.make_config(block_prob=1.0, block_min=0.4, block_max=0.6)
+  ep, fac = sampling.make_sampler(scene, cfg_b)(jax.random.PRNGKey(5), jnp.arange(16))
+  f = lambda x: np.asarray(x)
+  lim = scene.robot.limits
+  jb = f(fac.block)
+  assert np.all((jb >= 0) & (jb < 4))
+  np.testing.assert_array_equal(f(ep.limits.q_min), f(ep.true_limits.q_min))
+  np.testing.assert_array_equal(f(ep.limits.q_max), f(ep.true_limits.q_max))
+  for i in range(16):
+    j = jb[i]
+    changed = (f(ep.limits.q_min[i]) != f(lim.q_min)) | (f(ep.limits.q_max[i]) != f(lim.q_max))
+    assert changed.sum() == 1 and changed[j]
+    q0 = f(ep.q0[i])[j]
+    new = f(ep.limits.q_max[i])[j] if f(ep.limits.q_max[i])[j] != f(lim.q_max)[j] else f(ep.limits.q_min[i])[j]
+    assert f(ep.limits.q_min[i])[j] < q0 < f(ep.limits.q_max[i])[j]
+    frac = (new - q0) / (f(fac.q_target[i])[j] - q0)  # the target configuration is beyond the limit
+    assert 0.4 - 1e-9 <= frac <= 0.6 + 1e-9
+  none = sampling.make_sampler(scene, sampling.make_config())(jax.random.PRNGKey(5), jnp.arange(4))[1]
+  assert np.all(f(none.block) == -1)
+  with pytest.raises(QpjaxError, match="block_prob"):
+    sampling.make_config(block_prob=2.0)
+  with pytest.raises(QpjaxError, match="block_min"):
+    sampling.make_config(block_min=0.8, block_max=0.5)
+
+
+def test_unknown_limits_model_refused(tmp_path):
+  with pytest.raises(QpjaxError, match="limits model"):
+    sweep.main(["--episodes", "2", "--controllers", "qp@bogus", "--out", str(tmp_path / "x"), "--cache-dir", ""])
