@@ -2,7 +2,10 @@
 
 The 7 per-joint estimates a_max (symmetric, a_min = -a_max) are parameterised by their logarithms and tuned
 with optax (adam) on an objective computed by differentiating through a batch of IBVS episodes on the
-torque-limited MJX dynamic plant (bounds, solver and plant):
+torque-limited MJX dynamic plant (bounds, solver and plant). With ``--params a_max+decel`` the position
+bound gets its own braking deceleration (``qp_control(..., decel=...)``, see `qpjax.velocity_bounds`) and
+the parameter vector is 14 log-values: the 7 acceleration-box estimates a_max, then the 7 braking
+decelerations (one a_max per joint plays both roles otherwise; docs/tune_results.md).
 
     J(log a) = mean over episodes of
         task   : h sum_t (e_t / e_0)^2            time-integral of the normalised squared feature error [s]
@@ -12,7 +15,7 @@ torque-limited MJX dynamic plant (bounds, solver and plant):
                                                   velocity v = (q_{t+1} - q_t) / h vs the ramp the bounds
                                                   assume, r = (qd_{t-1} + qd_t) / 2
 
-Gradients by forward mode (`jax.jacfwd` over the 7 log-parameters, default) or reverse mode
+Gradients by forward mode (`jax.jacfwd` over the 7 or 14 log-parameters, default) or reverse mode
 (`jax.value_and_grad`). Measured on 2 shared CPU cores, B = 4, T = 50, 5 substeps: forward (fast-compile
 options) compiles in ~160 s and runs in 2.6 s; reverse compiles in ~700 s with full optimisation (run 1.0 s)
 and ~320 s with the fast-compile options (run 1.5 s), so forward mode is the default. Then a held-out check on fresh episodes: tuned vs the conservative guess
@@ -27,6 +30,7 @@ cause crossings).
     python -m experiments.tune --help
     python -m experiments.tune                      # CPU-sized defaults (~10-20 min on 2 cores)
     python -m experiments.tune --steps 3 --batch 2 --T 40 --test-batches 1   # smoke run
+    python -m experiments.tune --params a_max+decel   # 14 parameters: acceleration box and braking decel
 """
 
 from __future__ import annotations
@@ -45,6 +49,9 @@ import numpy as np
 
 PA10_A_MAX_SHEET = (5.0, 5.0, 10.0, 10.0, 30.0, 30.0, 30.0)
 CONSERVATIVE_SCALE = 0.5
+# "a_max": 7 log a_max (the position bound brakes with a_max, SPEC section 2);
+# "a_max+decel": 7 log a_max (acceleration box) then 7 log decel (braking deceleration of the position bound)
+PARAMS = ("a_max", "a_max+decel")
 # the derivatives of mjx.step take very long to compile on few cores; the optimisation level barely
 # matters for the run time at these sizes (tests/test_plants.py uses the same options)
 FAST_COMPILE = dict(compiler_options={"xla_backend_optimization_level": 0,
@@ -67,6 +74,7 @@ class TuneConfig:
   block_frac: float = 0.5   # fraction of episodes with a blocking position limit
   max_payload: float = 10.0  # payload drawn uniformly in [0, max_payload] [kg]
   fast_compile: bool = True
+  params: str = "a_max"     # parameterisation, one of PARAMS
 
 
 class Parts(NamedTuple):
@@ -129,6 +137,41 @@ def sheet_log_a():
   return jnp.log(jnp.asarray(PA10_A_MAX_SHEET))
 
 
+def _check_params(params: str):
+  if params not in PARAMS:
+    raise ValueError(f"params must be one of {PARAMS}, got {params!r}")
+
+
+def n_params(params: str) -> int:
+  _check_params(params)
+  return len(PA10_A_MAX_SHEET) * (1 if params == "a_max" else 2)
+
+
+def per_param(log_a7, params: str):
+  """A per-joint log-vector (7,) as a parameter vector: itself, or (a_max half, decel half) both = it."""
+  _check_params(params)
+  log_a7 = jnp.asarray(log_a7)
+  return log_a7 if params == "a_max" else jnp.concatenate([log_a7, log_a7])
+
+
+def split_params(theta, params: str):
+  """Parameter vector (log-values) -> (a_max (7,), decel (7,) or None)."""
+  _check_params(params)
+  x = jnp.exp(theta)
+  if params == "a_max":
+    return x, None
+  n = len(PA10_A_MAX_SHEET)
+  return x[:n], x[n:]
+
+
+def _named(theta, params: str) -> dict:
+  """a_max / decel lists of a parameter vector (decel None in the "a_max" parameterisation)."""
+  _check_params(params)
+  x = np.exp(np.asarray(theta))
+  n = len(PA10_A_MAX_SHEET)
+  return dict(a_max=x[:n].tolist(), decel=None if params == "a_max" else x[n:].tolist())
+
+
 def set_a_max(ep, a_max):
   """Episode batch with the controller's a_max (7,) (a_min = -a_max) for every episode."""
   B = ep.q0.shape[0]
@@ -137,13 +180,21 @@ def set_a_max(ep, a_max):
 
 
 def make_objective(scene, cfg: TuneConfig):
-  """`objective(log_a (7,), episodes) -> (J (), (Parts per episode, Metrics per episode))` (pure)."""
+  """`objective(theta, episodes) -> (J (), (Parts per episode, Metrics per episode))` (pure).
+
+  theta: (7,) log a_max (``cfg.params == "a_max"``), or (14,) log a_max then log decel
+  (``"a_max+decel"``; the braking deceleration is bound into the controller, so it may be traced)."""
   from envs import plants, runner
   from qpjax.controller import qp_control
 
+  _check_params(cfg.params)
   plant = plants.dynamic_plant(scene.robot, n_substeps=cfg.n_substeps)
-  run = functools.partial(runner.run_episode, scene, qp_control, T=cfg.T, plant=plant, tol_px=cfg.tol_px,
-                          stride=1)
+
+  def runner_for(controller):
+    return functools.partial(runner.run_episode, scene, controller, T=cfg.T, plant=plant, tol_px=cfg.tol_px,
+                             stride=1)
+
+  run_default = runner_for(qp_control)
 
   def per_episode(ep, metrics, tr):
     h = ep.h
@@ -159,8 +210,11 @@ def make_objective(scene, cfg: TuneConfig):
     total = task + cfg.w_cross * cross + cfg.w_track * track
     return Parts(total=total, task=task, cross=cross, track=track)
 
-  def objective(log_a, episodes):
-    ep = set_a_max(episodes, jnp.exp(log_a))
+  def objective(theta, episodes):
+    a_max, decel = split_params(theta, cfg.params)
+    ep = set_a_max(episodes, a_max)
+    # the same decel for every episode: closed over (a traced value under jit / jacfwd), not vmapped
+    run = run_default if decel is None else runner_for(functools.partial(qp_control, decel=decel))
     metrics, tr = jax.vmap(run)(ep)
     parts = jax.vmap(per_episode)(ep, metrics, tr)
     return jnp.mean(parts.total), (parts, metrics)
@@ -169,8 +223,8 @@ def make_objective(scene, cfg: TuneConfig):
 
 
 def make_functions(scene, cfg: TuneConfig, mode: str = "forward"):
-  """Jitted (value_fn, grad_fn): value_fn(log_a, ep) -> (J, (Parts, Metrics));
-  grad_fn(log_a, ep) -> (J, (Parts, Metrics), dJ/dlog_a)."""
+  """Jitted (value_fn, grad_fn): value_fn(theta, ep) -> (J, (Parts, Metrics));
+  grad_fn(theta, ep) -> (J, (Parts, Metrics), dJ/dtheta); theta as in `make_objective`."""
   obj = make_objective(scene, cfg)
   opts = FAST_COMPILE if cfg.fast_compile else {}
   value_fn = jax.jit(obj, **opts)
@@ -192,8 +246,8 @@ def make_functions(scene, cfg: TuneConfig, mode: str = "forward"):
 
 
 # ------------------------------------------------------------------------------------------ optimisation
-def tune(grad_fn, episodes, log_a0, *, steps: int, lr: float, lo, hi, progress=True):
-  """Adam on the log-parameters (projected onto [lo, hi]); returns (best log_a, history list)."""
+def tune(grad_fn, episodes, log_a0, *, steps: int, lr: float, lo, hi, progress=True, params: str = "a_max"):
+  """Adam on the log-parameters (projected onto [lo, hi]); returns (best log-parameters, history list)."""
   import optax
   from tqdm import tqdm
 
@@ -207,7 +261,7 @@ def tune(grad_fn, episodes, log_a0, *, steps: int, lr: float, lo, hi, progress=T
     J, (parts, _), g = grad_fn(la, episodes)
     J = float(J)
     hist.append(dict(step=k, J=J, task=float(jnp.mean(parts.task)), cross=float(jnp.mean(parts.cross)),
-                     track=float(jnp.mean(parts.track)), a_max=np.exp(np.asarray(la)).tolist(),
+                     track=float(jnp.mean(parts.track)), **_named(la, params),
                      grad=np.asarray(g).tolist(), seconds=time.time() - t0))
     if J < best[0]:
       best = (J, la)
@@ -216,7 +270,7 @@ def tune(grad_fn, episodes, log_a0, *, steps: int, lr: float, lo, hi, progress=T
   return best[1], hist
 
 
-def random_search(value_fn, episodes, n: int, seed: int, lo, hi, progress=True):
+def random_search(value_fn, episodes, n: int, seed: int, lo, hi, progress=True, params: str = "a_max"):
   """n log-uniform candidates in [lo, hi] evaluated on the training episodes; the best and the history."""
   from tqdm import tqdm
 
@@ -225,13 +279,13 @@ def random_search(value_fn, episodes, n: int, seed: int, lo, hi, progress=True):
   for k in tqdm(range(n), desc="random", disable=not progress):
     la = jnp.asarray(rng.uniform(np.asarray(lo), np.asarray(hi)))
     J = float(value_fn(la, episodes)[0])
-    hist.append(dict(step=k, J=J, a_max=np.exp(np.asarray(la)).tolist()))
+    hist.append(dict(step=k, J=J, **_named(la, params)))
     if J < best[0]:
       best = (J, la)
   return best[1], hist
 
 
-def evaluate(value_fn, chunks, log_a, T: int, h: float):
+def evaluate(value_fn, chunks, log_a, T: int, h: float, params: str = "a_max"):
   """Held-out metrics of one parameter vector over episode chunks (dict of plain numbers)."""
   parts, mets = [], []
   for ep in chunks:
@@ -245,7 +299,7 @@ def evaluate(value_fn, chunks, log_a, T: int, h: float):
   worst = cat(mets, "worst_crossing").max(axis=-1)
   hits = cat(mets, "limit_hits").sum(axis=-1)
   out = dict(
-      a_max=np.exp(np.asarray(log_a)).tolist(), n=int(success.size),
+      **_named(log_a, params), n=int(success.size),
       success_rate=float(success.mean()), converged_rate=float(conv.mean()),
       # convergence time with the budget (T + 1) h for episodes that never converge
       conv_time_mean=float(ct.mean()), conv_time_median=float(np.median(ct)),
@@ -258,13 +312,15 @@ def evaluate(value_fn, chunks, log_a, T: int, h: float):
 
 
 def _table(results: dict, ref: str = "conservative") -> str:
-  rows = ["| estimate | a_max [rad/s^2] | mean conv. time [s] | median [s] | vs conservative | success | "
-          "episodes w/ crossing | worst crossing [mrad] | J (task/cross/track) |",
-          "|---|---|---|---|---|---|---|---|---|"]
+  rows = ["| estimate | a_max [rad/s^2] | braking decel [rad/s^2] | mean conv. time [s] | median [s] | "
+          "vs conservative | success | episodes w/ crossing | worst crossing [mrad] | J (task/cross/track) |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
   base = results[ref]["conv_time_mean"]
+  fmt = lambda v: ", ".join(f"{x:.3g}" for x in v)
   for name, r in results.items():
-    a = ", ".join(f"{x:.3g}" for x in r["a_max"])
-    rows.append(f"| {name} | {a} | {r['conv_time_mean']:.3f} | {r['conv_time_median']:.3f} | "
+    a = fmt(r["a_max"])
+    dcl = "= a_max" if r.get("decel") is None else fmt(r["decel"])
+    rows.append(f"| {name} | {a} | {dcl} | {r['conv_time_mean']:.3f} | {r['conv_time_median']:.3f} | "
                 f"{100 * (r['conv_time_mean'] / base - 1):+.1f} % | {100 * r['success_rate']:.0f} % | "
                 f"{r['episodes_with_crossing']}/{r['n']} | {1e3 * r['worst_crossing_rad']:.2f} | "
                 f"{r['J']:.4f} ({r['task']:.4f}/{r['cross']:.4f}/{r['track']:.4f}) |")
@@ -288,11 +344,15 @@ def _plot(path, hist, rs_hist, title):
   ax[0].legend(fontsize=8)
   ax[0].grid(alpha=0.3)
   A = np.array([h["a_max"] for h in hist]) / np.asarray(PA10_A_MAX_SHEET)
+  has_decel = bool(hist) and hist[0].get("decel") is not None
   for j in range(A.shape[1]):
-    ax[1].plot(ks, A[:, j], label=f"joint {j + 1}")
+    line, = ax[1].plot(ks, A[:, j], label=f"joint {j + 1}" + (" a_max" if has_decel and j == 0 else ""))
+    if has_decel:
+      D = np.array([h["decel"] for h in hist]) / np.asarray(PA10_A_MAX_SHEET)
+      ax[1].plot(ks, D[:, j], "--", color=line.get_color(), label="decel (dashed)" if j == 0 else None)
   ax[1].set_yscale("log")
   ax[1].set_xlabel("adam step")
-  ax[1].set_ylabel("a_max / data sheet")
+  ax[1].set_ylabel("a_max, decel / data sheet" if has_decel else "a_max / data sheet")
   ax[1].legend(fontsize=7, ncol=2)
   ax[1].grid(alpha=0.3)
   fig.suptitle(title, fontsize=9)
@@ -313,7 +373,10 @@ def main(argv=None):
   p.add_argument("--steps", type=int, default=15, help="adam steps (= random-search candidates)")
   p.add_argument("--lr", type=float, default=0.15, help="adam learning rate on log a_max")
   p.add_argument("--mode", choices=("reverse", "forward"), default="forward",
-                 help="gradient mode (forward: jacfwd over the 7 log-parameters; compiles ~4x faster here)")
+                 help="gradient mode (forward: jacfwd over the log-parameters; compiles ~4x faster here)")
+  p.add_argument("--params", choices=PARAMS, default=d.params,
+                 help="a_max: 7 log a_max (the position bound brakes with a_max); a_max+decel: 14, the "
+                      "acceleration box a_max (a_min = -a_max) then the braking decel of the position bound")
   p.add_argument("--w-cross", type=float, default=d.w_cross)
   p.add_argument("--w-track", type=float, default=d.w_track)
   p.add_argument("--test-batches", type=int, default=2, help="held-out episodes = test_batches x batch")
@@ -321,21 +384,23 @@ def main(argv=None):
   p.add_argument("--no-fast-compile", action="store_true", help="full XLA optimisation (slow compile)")
   p.add_argument("--out", default="results/tune", help="JSON / table output folder")
   p.add_argument("--fig", default="docs/figures/tune_curve.png", help="optimisation-curve PNG")
+  p.add_argument("--float32", action="store_true", help="single precision (x64 off; default float64)")
   p.add_argument("--quiet", action="store_true")
   a = p.parse_args(argv)
 
-  jax.config.update("jax_enable_x64", True)
+  jax.config.update("jax_enable_x64", not a.float32)
   from envs import ibvs
 
   cfg = TuneConfig(batch=a.batch, T=a.T, h=a.h, n_substeps=a.substeps, lam=a.lam, w_cross=a.w_cross,
-                   w_track=a.w_track, fast_compile=not a.no_fast_compile)
+                   w_track=a.w_track, fast_compile=not a.no_fast_compile, params=a.params)
+  P = cfg.params
   scene = ibvs.make_ibvs_scene()
   t_start = time.time()
   train = make_episodes(scene, cfg.batch, a.seed, cfg)
   test = episode_chunks(make_episodes(scene, cfg.batch * a.test_batches, a.seed + 1000, cfg), cfg.batch)
   value_fn, grad_fn = make_functions(scene, cfg, a.mode)
 
-  sheet = sheet_log_a()
+  sheet = per_param(sheet_log_a(), P)  # (7,) or (14,): both halves start from the same per-joint values
   cons = sheet + np.log(CONSERVATIVE_SCALE)
   lo, hi = sheet + np.log(0.1), sheet + np.log(10.0)
   t0 = time.time()
@@ -348,24 +413,30 @@ def main(argv=None):
     print(f"compile+first run: grad {t_compile_grad:.0f} s, value {t_compile_value:.0f} s", flush=True)
 
   t0 = time.time()
-  la_tuned, hist = tune(grad_fn, train, cons, steps=a.steps, lr=a.lr, lo=lo, hi=hi, progress=not a.quiet)
+  la_tuned, hist = tune(grad_fn, train, cons, steps=a.steps, lr=a.lr, lo=lo, hi=hi, progress=not a.quiet,
+                        params=P)
   t_tune = time.time() - t0
   t0 = time.time()
   # the random search gets the same episode evaluations: steps x batch, candidates log-uniform
-  # in [0.25, 4] x data sheet
+  # in [0.25, 4] x data sheet (in all 7 or 14 dimensions)
   la_rs, rs_hist = random_search(value_fn, train, a.steps, a.seed + 7, sheet + np.log(0.25),
-                                 sheet + np.log(4.0), progress=not a.quiet)
+                                 sheet + np.log(4.0), progress=not a.quiet, params=P)
   t_rs = time.time() - t0
 
   t0 = time.time()
-  results = {name: evaluate(value_fn, test, la, cfg.T, cfg.h) for name, la in
-             (("conservative", cons), ("data sheet", sheet), ("random search", la_rs), ("tuned (adam)", la_tuned))}
+  candidates = [("conservative", cons), ("data sheet", sheet), ("random search", la_rs), ("tuned (adam)", la_tuned)]
+  if P == "a_max+decel":  # which half did it: each tuned half alone, the other at the conservative guess
+    n = len(PA10_A_MAX_SHEET)
+    candidates += [("tuned a_max, conservative decel", jnp.concatenate([la_tuned[:n], cons[n:]])),
+                   ("conservative a_max, tuned decel", jnp.concatenate([cons[:n], la_tuned[n:]]))]
+  results = {name: evaluate(value_fn, test, la, cfg.T, cfg.h, params=P) for name, la in candidates}
   t_eval = time.time() - t0
   table = _table(results)
   timing = dict(compile_grad_s=t_compile_grad, compile_value_s=t_compile_value, tune_s=t_tune,
                 random_search_s=t_rs, eval_s=t_eval, total_s=time.time() - t_start,
                 grad_step_s=float(np.median([h["seconds"] for h in hist[1:]])) if len(hist) > 1 else None,
-                cpu_count=os.cpu_count(), backend=jax.default_backend())
+                cpu_count=os.cpu_count(), backend=jax.default_backend(),
+                dtype="float32" if a.float32 else "float64")
   out = dict(config=dataclasses.asdict(cfg), args=vars(a), timing=timing, history=hist,
              random_search=rs_hist, heldout=results, episodes_train=cfg.batch,
              episodes_test=cfg.batch * a.test_batches, episode_evaluations_each=a.steps * cfg.batch)
@@ -376,7 +447,8 @@ def main(argv=None):
     f.write(table + "\n")
   if a.fig:
     os.makedirs(os.path.dirname(a.fig) or ".", exist_ok=True)
-    _plot(a.fig, hist, rs_hist, f"tuning a_max ({a.mode} mode): B={cfg.batch}, T={cfg.T}, h={cfg.h}")
+    what = "a_max" if P == "a_max" else "a_max and braking decel"
+    _plot(a.fig, hist, rs_hist, f"tuning {what} ({a.mode} mode): B={cfg.batch}, T={cfg.T}, h={cfg.h}")
   print(table)
   print(json.dumps(timing))
   return out

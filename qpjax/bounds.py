@@ -16,6 +16,10 @@ Three limits are merged into one box ``lo <= qd <= hi`` on the next commanded ve
   twice, because the coming period's velocity moves the joint before the staircase
   starts: :math:`P(d) = S(d - h S(d))` (0 when either distance is <= 0).
 
+The braking deceleration of the position bound is, by default, the acceleration
+estimate itself (|a_min| toward the upper limit, a_max toward the lower); the option
+``decel`` of `velocity_bounds` gives it a separate estimate.
+
 Conflicts (lo > hi, after an external push or a bad estimate) are resolved by
 priority: position, then acceleration, then velocity. The returned box always has
 lo <= hi, is finite, and never lets a joint cross a position limit.
@@ -32,6 +36,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from qpjax.errors import QpjaxError
 from qpjax.limits import JointLimits
@@ -121,16 +126,64 @@ def _meet(lo, hi, lo_by, hi_by, c_lo, c_hi, c_lab):
   return out_lo, out_hi, out_lo_by, out_hi_by, above | below
 
 
+def _check_decel(decel, shape):
+  """Shape check always; positivity/finiteness only for concrete values (not tracers)."""
+  try:
+    ok = np.broadcast_shapes(np.shape(decel), tuple(shape)) == tuple(shape)
+  except ValueError:
+    ok = False
+  if not ok:
+    raise QpjaxError(f"velocity_bounds: decel {np.shape(decel)} must broadcast to the joints {tuple(shape)}")
+  if isinstance(decel, jax.core.Tracer):
+    return
+  try:
+    arr = np.asarray(decel, dtype=np.float64)
+  except (TypeError, ValueError):
+    raise QpjaxError(f"velocity_bounds: decel must be numeric, got {decel!r}") from None
+  bad = ~(np.isfinite(arr) & (arr > 0))
+  if np.any(bad):
+    where = f" (joint {np.argwhere(bad)[0].tolist()})" if arr.ndim else ""
+    raise QpjaxError(f"velocity_bounds: decel must be positive and finite{where}, got {decel!r}")
+
+
 def velocity_bounds(limits: JointLimits, q: jax.Array, qd_prev: jax.Array, h,
-                    variant: str = "paper"):
+                    variant: str = "paper", decel=None):
   r"""The box [lo, hi] on the next commanded joint velocity (SPEC section 2).
 
   .. math::
-     hi = \min(v_{max},\ \dot q_{prev} + h a_{max},\ P(q_{max} - q)), \quad
-     lo = \max(-v_{max},\ \dot q_{prev} + h a_{min},\ -P(q - q_{min})),
+     hi = \min(v_{max},\ \dot q_{prev} + h a_{max},\ P_{A_+}(q_{max} - q)), \quad
+     lo = \max(-v_{max},\ \dot q_{prev} + h a_{min},\ -P_{A_-}(q - q_{min})),
 
-  with the upper position bound using the deceleration :math:`|a_{min}|` and the
-  lower one :math:`a_{max}`. A joint at or beyond a limit gets 0 on that side.
+  where :math:`P_A` is the position speed (`position_speed`) for the braking
+  deceleration :math:`A`. By default (``decel=None``) :math:`A_+ = |a_{min}|` and
+  :math:`A_- = a_{max}`, the acceleration estimates themselves (SPEC section 2). A joint
+  at or beyond a limit gets 0 on that side.
+
+  **Separate braking estimate** (``decel``, beyond the paper): :math:`A_+ = A_- =`
+  ``decel``, independent of the acceleration box. The box then has two estimates per
+  joint, with two roles: ``a_min``/``a_max`` bound the change of the command per period
+  (how fast the joint may speed up or slow down), ``decel`` is the deceleration the
+  position bound *plans* to brake with. Far from the limit
+  :math:`P_A(d) \approx \sqrt{2 A d}`, so a ``decel`` below the acceleration estimate
+  lowers the speed allowed at a given distance, i.e. braking starts earlier (a margin
+  for a plant that lags the command, as the torque-limited servos of the dynamic plant
+  do). :math:`S_A(d)` is increasing in :math:`A`, but the twice-applied :math:`P_A` is
+  not everywhere: for :math:`A h^2 \le d < 3 A h^2` it is
+  :math:`(d - A h^2) / (2h)`, decreasing in :math:`A`, so within :math:`3 A h^2` of
+  the limit a smaller ``decel`` can allow up to :math:`A h / 3` more speed (measured:
+  `tests/test_bounds.py`); for :math:`d \ge 3 A h^2` a smaller ``decel`` never gives a
+  larger bound.
+
+  Safety: the stop guarantee (never crossing a limit with a plant that holds or ramps
+  the commands) only needs the staircase to be executable: the command must be allowed
+  to drop by ``decel * h`` per period toward the limit, and the plant must realise that.
+  Both hold whenever ``decel`` does not exceed the deceleration actually available
+  (:math:`|a_{min}|` toward the upper limit and :math:`a_{max}` toward the lower one,
+  when those are the true values): then, from rest, the position bound never conflicts
+  with the acceleration box. A ``decel`` above it plans a braking the joint cannot
+  do; the position side then wins the conflict and asks for more deceleration than
+  the plant has. Both checked in `tests/test_bounds.py` (kinematic hold/ramp plant
+  realising at most the true accelerations, worst-case commands).
 
   Args:
     limits: `JointLimits` (n,).
@@ -138,6 +191,11 @@ def velocity_bounds(limits: JointLimits, q: jax.Array, qd_prev: jax.Array, h,
     qd_prev: the velocity commanded at the previous step (n,) [rad/s].
     h: control period [s] > 0.
     variant: "paper" or "exact-hold" (see `position_speed`).
+    decel: optional braking deceleration [rad/s^2] > 0 of the position bound, used on
+      both sides; a scalar or an array broadcastable to (n,) (traced values allowed,
+      e.g. for tuning; concrete non-positive or non-finite values raise `QpjaxError`).
+      None (default): :math:`|a_{min}|` for the upper side and :math:`a_{max}` for the
+      lower side.
 
   Returns:
     (lo, hi, info): lo <= hi, both (n,) and finite; info a `BoundInfo`.
@@ -162,8 +220,13 @@ def velocity_bounds(limits: JointLimits, q: jax.Array, qd_prev: jax.Array, h,
   qd_prev = jnp.where(qd_ok, qd_prev, 0.0)
   q_safe = jnp.where(q_ok, q, 0.5 * (limits.q_min + limits.q_max))
 
-  p_hi = position_speed(limits.q_max - q_safe, -limits.a_min, h, variant)
-  p_lo = -position_speed(q_safe - limits.q_min, limits.a_max, h, variant)
+  if decel is None:
+    dec_hi, dec_lo = -limits.a_min, limits.a_max
+  else:
+    _check_decel(decel, q.shape)
+    dec_hi = dec_lo = jnp.broadcast_to(jnp.asarray(decel, dtype=jnp.result_type(limits.a_max)), q.shape)
+  p_hi = position_speed(limits.q_max - q_safe, dec_hi, h, variant)
+  p_lo = -position_speed(q_safe - limits.q_min, dec_lo, h, variant)
   a_lo = qd_prev + h * limits.a_min
   a_hi = qd_prev + h * limits.a_max
 

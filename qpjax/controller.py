@@ -53,7 +53,7 @@ class ControlInfo(NamedTuple):
 
 def qp_control(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, weights=None,
                eps: float = DEFAULT_EPS, iters: int = DEFAULT_ITERS, variant: str = "paper",
-               active0=None):
+               active0=None, decel=None):
   """One control step of the QP controller (Ellekilde et al. 2007).
 
   Args:
@@ -69,6 +69,9 @@ def qp_control(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, weights=None
     iters: static solver iterations.
     variant: position-bound variant, "paper" or "exact-hold".
     active0: optional warm start (at_lower, at_upper) from the previous step's info.
+    decel: optional braking deceleration [rad/s^2] > 0 of the position bound (scalar or
+      (n,), both sides), separate from the acceleration box; None: |a_min| / a_max as
+      in SPEC section 2 (see `qpjax.velocity_bounds`).
 
   Returns:
     (qd, info): qd (n,) inside the box and finite; info a `ControlInfo`.
@@ -85,7 +88,7 @@ def qp_control(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, weights=None
   A = jnp.asarray(A)
   if A.ndim != 2 or A.shape[1] != limits.q_min.shape[-1]:
     raise QpjaxError(f"qp_control: A must be (m, {limits.q_min.shape[-1]}), got {A.shape}")
-  lo, hi, binfo = velocity_bounds(limits, q, qd_prev, h, variant=variant)
+  lo, hi, binfo = velocity_bounds(limits, q, qd_prev, h, variant=variant, decel=decel)
   qd_prev = jnp.asarray(qd_prev)
   x0 = jnp.where(jnp.isfinite(qd_prev), qd_prev, 0.0)
   qd, sinfo = solve_box_lsq(A, b, lo, hi, weights=weights, eps=eps, iters=iters, x0=x0,

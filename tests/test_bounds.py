@@ -160,3 +160,218 @@ def test_invalid_period_and_shapes_raise():
     qpjax.velocity_bounds(lim, jnp.zeros(4), jnp.zeros(3), 0.01)
   with pytest.raises(ValueError, match="variant"):
     qpjax.velocity_bounds(lim, jnp.zeros(3), jnp.zeros(3), 0.01, variant="nope")
+
+
+# ------------------------------------------------------------------ a separate braking deceleration (decel)
+def _random_box_states(seed, n):
+  """Symmetric random joints, positions concentrated near a limit, random previous commands."""
+  rng = np.random.default_rng(seed)
+  q_min = rng.uniform(-3, 0, n)
+  q_max = q_min + rng.uniform(0.05, 4, n)
+  a_max = 10 ** rng.uniform(-1, 1.7, n)
+  h = 10 ** rng.uniform(-3, -1, n)
+  lim = qpjax.JointLimits(q_min=q_min, q_max=q_max, v_max=10 ** rng.uniform(-1, 1, n), a_max=a_max)
+  dist = a_max * h * h * 10 ** rng.uniform(-1, 3, n)
+  q = np.where(rng.uniform(size=n) < 0.5, q_max - dist, q_min + dist)
+  q = np.clip(q, q_min - 0.01, q_max + 0.01)
+  qd = rng.normal(size=n) * 10 ** rng.uniform(-1, 0.5, n)
+  return lim, jnp.asarray(q), jnp.asarray(qd), jnp.asarray(h), rng
+
+
+def test_decel_none_and_decel_equal_to_a_max_are_the_default():
+  lim, q, qd, h, _ = _random_box_states(20, 20_000)
+  ref = qpjax.velocity_bounds(lim, q, qd, h)
+  for decel in (None, lim.a_max, np.asarray(lim.a_max)):
+    out = qpjax.velocity_bounds(lim, q, qd, h, decel=decel)
+    for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(out)):
+      np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  # asymmetric limits: the default brakes with |a_min| toward q_max and a_max toward q_min
+  rng = np.random.default_rng(21)
+  a_min = -np.asarray(lim.a_max) * 10 ** rng.uniform(-0.5, 0.5, q.shape[0])
+  alim = lim.replace(a_min=jnp.asarray(a_min))
+  lo, hi, info = qpjax.velocity_bounds(alim, q, qd, h)
+  p_hi = qpjax.position_speed(alim.q_max - q, -alim.a_min, h)
+  p_lo = -qpjax.position_speed(q - alim.q_min, alim.a_max, h)
+  ok = ~np.asarray(info.conflict)
+  np.testing.assert_array_equal(np.asarray(hi)[ok], np.minimum(np.minimum(p_hi, qd + h * alim.a_max),
+                                                               alim.v_max)[ok])
+  np.testing.assert_array_equal(np.asarray(lo)[ok], np.maximum(np.maximum(p_lo, qd + h * alim.a_min),
+                                                               -alim.v_max)[ok])
+  # a scalar decel broadcasts
+  lim3 = qpjax.JointLimits(q_min=-np.ones(3), q_max=np.ones(3), v_max=1.0, a_max=10.0)
+  a = qpjax.velocity_bounds(lim3, jnp.array([0.9, 0.0, -0.95]), jnp.array([0.5, 0.0, -0.5]), 0.01, decel=2.0)
+  b = qpjax.velocity_bounds(lim3, jnp.array([0.9, 0.0, -0.95]), jnp.array([0.5, 0.0, -0.5]), 0.01,
+                            decel=jnp.full(3, 2.0))
+  np.testing.assert_array_equal(np.asarray(a[1]), np.asarray(b[1]))
+
+
+def test_smaller_decel_tightens_the_position_bound():
+  """P_A(d) is non-increasing as A decreases for d >= 3 A h^2 (A the larger deceleration); closer to the
+  limit the twice-applied staircase is (d - A h^2) / (2h), decreasing in A, and a smaller decel may allow
+  up to A h / 3 more. The single staircase S (variant "exact-hold") is monotone everywhere."""
+  rng = np.random.default_rng(22)
+  n = 200_000
+  A = 10 ** rng.uniform(-1, 1.7, n)
+  h = 10 ** rng.uniform(-3, -1, n)
+  k = rng.uniform(0.01, 1.0, n)
+  d = A * h * h * 10 ** rng.uniform(-2, 3, n)
+  r = d / (A * h * h)
+  p_big = np.asarray(qpjax.position_speed(jnp.asarray(d), jnp.asarray(A), jnp.asarray(h)))
+  p_small = np.asarray(qpjax.position_speed(jnp.asarray(d), jnp.asarray(k * A), jnp.asarray(h)))
+  far = r >= 3.0
+  tol = 1e-12 * np.maximum(1.0, p_big)
+  assert np.all(p_small[far] <= p_big[far] + tol[far])
+  assert np.any(p_small[~far] > p_big[~far] + tol[~far])  # the band near the limit is real
+  assert np.max((p_small - p_big) / (A * h)) <= 1.0 / 3.0 + 1e-9
+  band = (r >= 1.0) & (r < 3.0)
+  np.testing.assert_allclose(p_big[band], (d - A * h * h)[band] / (2 * h[band]), rtol=1e-9, atol=1e-15)
+  s_big = np.asarray(qpjax.position_speed(jnp.asarray(d), jnp.asarray(A), jnp.asarray(h), "exact-hold"))
+  s_small = np.asarray(qpjax.position_speed(jnp.asarray(d), jnp.asarray(k * A), jnp.asarray(h), "exact-hold"))
+  assert np.all(s_small <= s_big * (1 + 1e-12) + 1e-15)
+
+
+def test_smaller_decel_never_loosens_a_conflict_free_box():
+  """Outside the 3 A h^2 band and without a conflict (which collapses the box onto the position bound),
+  the box with decel <= a_max lies inside the default box; the speed toward a limit never grows."""
+  lim, q, qd, h, rng = _random_box_states(23, 200_000)
+  k = rng.uniform(0.05, 1.0, q.shape[0])
+  lo0, hi0, _ = qpjax.velocity_bounds(lim, q, qd, h)
+  lo1, hi1, info = qpjax.velocity_bounds(lim, q, qd, h, decel=lim.a_max * k)
+  lo0, hi0, lo1, hi1 = map(np.asarray, (lo0, hi0, lo1, hi1))
+  band = 3 * np.asarray(lim.a_max * h * h)
+  far = (np.asarray(lim.q_max - q) >= band) & (np.asarray(q - lim.q_min) >= band)
+  sel = far & ~np.asarray(info.conflict)
+  assert sel.sum() > 50_000
+  tol = 1e-12 * (1.0 + np.abs(hi0) + np.abs(lo0))  # rounding of the two staircases
+  assert np.all(hi1[sel] <= hi0[sel] + tol[sel]) and np.all(lo1[sel] >= lo0[sel] - tol[sel])
+  # the position bound itself (speed toward each limit) is tighter wherever it is outside the band
+  up = np.asarray(lim.q_max - q) >= band
+  dn = np.asarray(q - lim.q_min) >= band
+  p_hi = lambda a: np.asarray(qpjax.position_speed(lim.q_max - q, a, h))
+  p_lo = lambda a: np.asarray(qpjax.position_speed(q - lim.q_min, a, h))
+  assert np.all(p_hi(lim.a_max * k)[up] <= p_hi(lim.a_max)[up] * (1 + 1e-12))
+  assert np.all(p_lo(lim.a_max * k)[dn] <= p_lo(lim.a_max)[dn] * (1 + 1e-12))
+
+
+def _joints_for_decel(seed, n=2000):
+  rng = np.random.default_rng(seed)
+  q_min = rng.uniform(-3, 0, n)
+  q_max = q_min + rng.uniform(0.05, 1, n)  # short ranges and long periods: 500 steps reach the limits
+  a_max = 10 ** rng.uniform(-1, 1.7, n)
+  a_min = -a_max * 10 ** rng.uniform(-0.5, 0.5, n)
+  lim = qpjax.JointLimits(q_min=q_min, q_max=q_max, v_max=10 ** rng.uniform(-1, 1, n), a_max=a_max,
+                          a_min=a_min)
+  h = jnp.asarray(10 ** rng.uniform(-2.5, -1, n))
+  q0 = jnp.asarray(q_min + (q_max - q_min) * rng.uniform(0.01, 0.99, n))
+  true_decel = np.minimum(a_max, -a_min)  # available toward both limits
+  return lim, h, q0, true_decel, rng
+
+
+def _simulate_true_accel(lim, h, q0, decel, policy, plant, steps=500, seed=0):
+  """Worst-case commands at hi / lo on a kinematic plant that realises at most the true accelerations
+  [a_min, a_max] of `lim` (it equals the plain hold / ramp plant whenever the box has no conflict).
+  Returns (worst crossing, conflicts per joint, closest approach to q_max and to q_min as range fractions)."""
+
+  def step(c, key):
+    q, cmd, v, worst, nconf, lo_used, hi_used = c
+    lo, hi, info = qpjax.velocity_bounds(lim, q, cmd, h, decel=decel)
+    qd = {"top": hi, "bottom": lo, "bang": jnp.where(jax.random.uniform(key, q.shape) < 0.5, lo, hi)}[policy]
+    v_new = jnp.clip(qd, v + h * lim.a_min, v + h * lim.a_max)
+    q = q + h * (v_new if plant == "hold" else 0.5 * (v + v_new))
+    frac = (q - lim.q_min) / (lim.q_max - lim.q_min)
+    return (q, qd, v_new, jnp.maximum(worst, jnp.maximum(q - lim.q_max, lim.q_min - q)),
+            nconf + info.conflict.astype(jnp.int32), jnp.minimum(lo_used, frac), jnp.maximum(hi_used, frac)), None
+
+  n = q0.shape[0]
+  z = jnp.zeros(n)
+  init = (q0, z, z, jnp.full(n, -jnp.inf), jnp.zeros(n, jnp.int32), jnp.full(n, jnp.inf), jnp.full(n, -jnp.inf))
+  keys = jax.random.split(jax.random.PRNGKey(seed), steps)
+  out, _ = jax.jit(lambda c, k: jax.lax.scan(step, c, k))(init, keys)
+  worst, nconf, lo_used, hi_used = (np.asarray(x) for x in out[3:])
+  return worst, nconf, 1.0 - lo_used, hi_used
+
+
+@pytest.mark.parametrize("plant", ["hold", "ramp"])
+@pytest.mark.parametrize("policy", ["top", "bottom", "bang"])
+def test_decel_below_the_true_deceleration_never_crosses(plant, policy):
+  lim, h, q0, true_decel, rng = _joints_for_decel(24)
+  decel = true_decel * rng.uniform(0.05, 1.0, true_decel.shape)
+  decel[:100] = true_decel[:100]  # the edge decel = true deceleration
+  worst, nconf, near_lo, near_hi = _simulate_true_accel(lim, h, q0, decel, policy, plant)
+  rng_ = np.asarray(lim.q_max - lim.q_min)
+  assert np.all(worst <= 1e-12 * rng_), f"crossing {worst.max()}"
+  assert nconf.sum() == 0  # the staircase never asked for more deceleration than the box allows
+  if policy == "top":
+    assert np.median(near_hi) > 0.99
+  if policy == "bottom":
+    assert np.median(near_lo) > 0.99
+
+
+def test_decel_above_the_true_deceleration_crosses():
+  """The control case: a braking estimate 3x the deceleration the plant can realise does cross."""
+  lim, h, q0, _, _ = _joints_for_decel(25)
+  too_high = 3.0 * np.maximum(np.asarray(lim.a_max), -np.asarray(lim.a_min))
+  worst, nconf, _, _ = _simulate_true_accel(lim, h, q0, too_high, "top", "ramp")
+  rng_ = np.asarray(lim.q_max - lim.q_min)
+  assert np.mean(worst > 1e-9 * rng_) > 0.3 and nconf.sum() > 0
+
+
+@pytest.mark.parametrize("variant", ["paper", "exact-hold"])
+def test_gradient_wrt_decel_matches_finite_differences(variant):
+  """d(lo, hi)/d decel (forward and reverse mode) vs central differences. The acceleration box and v_max are
+  made loose, so that the position bound (braking with decel) makes the box, away from the limit's last
+  3 decel h^2 where P does not depend on decel or is 0."""
+  rng = np.random.default_rng(26)
+  n = 4000
+  decel = jnp.asarray(10 ** rng.uniform(-1, 1.7, n))
+  h = jnp.asarray(10 ** rng.uniform(-3, -1, n))
+  q_min = rng.uniform(-3, 0, n)
+  q_max = q_min + 4.0
+  lim = qpjax.JointLimits(q_min=q_min, q_max=q_max, v_max=1e6, a_max=1e6)
+  dist = np.asarray(decel * h * h) * 10 ** rng.uniform(0.5, 4, n)
+  up = rng.uniform(size=n) < 0.5
+  q = jnp.asarray(np.where(up, q_max - dist, q_min + dist))
+  qd = jnp.zeros(n)
+
+  def box(dec):
+    lo, hi, _ = qpjax.velocity_bounds(lim, q, qd, h, variant=variant, decel=dec)
+    return jnp.stack([lo, hi])
+
+  f = jax.jit(box)
+  # the box is elementwise: one JVP with a direction of ones gives every d(lo_i, hi_i)/d decel_i
+  _, g = jax.jit(lambda d: jax.jvp(box, (d,), (jnp.ones_like(d),)))(decel)
+  g = np.asarray(g)
+  eps = 1e-6 * decel
+  fp, f0, fm = (np.asarray(f(decel + s * eps)) for s in (1.0, 0.0, -1.0))
+  right, left = (fp - f0) / eps, (f0 - fm) / eps
+  fd = (fp - fm) / (2 * eps)
+  _, _, info = qpjax.velocity_bounds(lim, q, qd, h, variant=variant, decel=decel)
+  near = np.stack([~up, up])  # the side facing the near limit
+  assert np.all((np.stack([np.asarray(info.lo_by), np.asarray(info.hi_by)]) == Limit.POSITION)[near])
+  smooth = np.abs(right - left) <= 1e-4 * np.abs(fd)  # not at a kink of floor(j)
+  sel = near & smooth
+  # (P can be locally independent of decel, e.g. P = d / (3h) for 3 <= d / (decel h^2) < 4.5, "paper")
+  assert sel.sum() > 0.9 * n and np.mean(np.abs(g[sel]) > 0) > 0.9
+  noise = 1e-14 * (1.0 + np.abs(f0)) / np.asarray(eps)  # rounding of the differences
+  assert np.all(np.abs(g - fd)[sel] <= (1e-5 * np.abs(fd) + noise)[sel])
+  assert np.all(g[1][up] >= -1e-12) and np.all(g[0][~up] <= 1e-12)  # more braking: not slower toward the limit
+  # reverse mode agrees with forward mode
+  gr = jax.grad(lambda d: jnp.sum(box(d)[1]))(decel)
+  np.testing.assert_allclose(np.asarray(gr), g[1], rtol=1e-12, atol=1e-15)
+
+
+def test_invalid_decel_raises_and_traced_decel_is_unchecked():
+  lim = qpjax.JointLimits(q_min=-np.ones(3), q_max=np.ones(3), v_max=1.0, a_max=10.0)
+  z = jnp.zeros(3)
+  for bad in (0.0, -1.0, [1.0, np.nan, 1.0], [1.0, 2.0, np.inf], [1.0, -2.0, 3.0]):
+    with pytest.raises(qpjax.QpjaxError, match="decel"):
+      qpjax.velocity_bounds(lim, z, z, 0.01, decel=bad)
+  with pytest.raises(qpjax.QpjaxError, match="decel"):
+    qpjax.velocity_bounds(lim, z, z, 0.01, decel=jnp.ones(4))
+  with pytest.raises(qpjax.QpjaxError, match="decel"):
+    qpjax.qp_control(lim, z, z, jnp.ones((1, 3)), jnp.zeros(1), 0.01, decel=-1.0)
+  # traced values are not checked (no exceptions inside jit); a valid one works under jit and vmap
+  f = jax.jit(lambda d: qpjax.velocity_bounds(lim, jnp.full(3, 0.99), z, 0.01, decel=d)[1])
+  assert np.all(np.isfinite(np.asarray(f(jnp.full(3, 2.0)))))
+  hs = jax.vmap(f)(jnp.array([[1.0, 2.0, 4.0], [8.0, 16.0, 32.0]]))
+  assert hs.shape == (2, 3) and np.all(np.isfinite(np.asarray(hs)))
