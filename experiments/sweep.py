@@ -381,7 +381,7 @@ def _plots(out: str, tables: dict[str, dict]) -> list[str]:
       for c, sel in _bins(np.asarray(cols[fac], float)):
         k, n = int(cols["success"][sel].sum()), int(sel.sum())
         w = wilson(k, n)
-        xs.append(c), ys.append(k / n), lo.append(k / n - w[0]), hi.append(w[1] - k / n)
+        xs.append(c), ys.append(k / n), lo.append(max(0.0, k / n - w[0])), hi.append(max(0.0, w[1] - k / n))
       ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=2, label=name)
     ax.set_xlabel(labels[fac])
     ax.set_ylabel("success rate (95% Wilson)")
