@@ -115,7 +115,7 @@ def make_episodes(scene, n: int, seed: int, cfg: TuneConfig):
                                seed=int(rng.integers(0, 2 ** 31)))
     except Exception:  # noqa: BLE001 -- target behind the camera: draw again
       continue
-    s0 = np.asarray(ibvs.observe(scene, jnp.asarray(q0)).s)
+    s0 = np.asarray(ibvs._observe_jit(scene, jnp.asarray(q0)).s)  # jitted: the eager MJX call takes seconds
     s_star = np.asarray(ep.s_star)
     if np.any(s_star < 0) or np.any(s_star[0::2] > scene.width) or np.any(s_star[1::2] > scene.height) \
         or np.max(np.abs(s0 - s_star)) < 10.0:
@@ -382,6 +382,11 @@ def main(argv=None):
   p.add_argument("--test-batches", type=int, default=2, help="held-out episodes = test_batches x batch")
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--no-fast-compile", action="store_true", help="full XLA optimisation (slow compile)")
+  p.add_argument("--start", default=None, metavar="A[:D]",
+                 help="adam start as multiples of the data sheet: A for a_max, D for decel (default: the "
+                      f"conservative guess {CONSERVATIVE_SCALE})")
+  p.add_argument("--probe", nargs="*", default=[], metavar="A[:D]",
+                 help="extra held-out rows: a_max = A x sheet (and decel = D x sheet), e.g. 1:0.25")
   p.add_argument("--out", default="results/tune", help="JSON / table output folder")
   p.add_argument("--fig", default="docs/figures/tune_curve.png", help="optimisation-curve PNG")
   p.add_argument("--float32", action="store_true", help="single precision (x64 off; default float64)")
@@ -403,6 +408,22 @@ def main(argv=None):
   sheet = per_param(sheet_log_a(), P)  # (7,) or (14,): both halves start from the same per-joint values
   cons = sheet + np.log(CONSERVATIVE_SCALE)
   lo, hi = sheet + np.log(0.1), sheet + np.log(10.0)
+
+  def multiples(spec: str):
+    """'A' or 'A:D' (multiples of the data sheet) -> parameter vector."""
+    try:
+      vals = [float(x) for x in spec.split(":")]
+    except ValueError:
+      p.error(f"expected A or A:D (numbers), got {spec!r}")
+    if not 1 <= len(vals) <= (1 if P == "a_max" else 2) or min(vals) <= 0:
+      p.error(f"expected positive A{'' if P == 'a_max' else ' or A:D'} for --params {P}, got {spec!r}")
+    A = vals[0]
+    D = vals[1] if len(vals) > 1 else A
+    s7 = sheet_log_a()
+    return s7 + np.log(A) if P == "a_max" else jnp.concatenate([s7 + np.log(A), s7 + np.log(D)])
+
+  start = cons if a.start is None else multiples(a.start)
+  probes = [(f"probe {x} x sheet", multiples(x)) for x in a.probe]
   t0 = time.time()
   jax.block_until_ready(grad_fn(cons, train))
   t_compile_grad = time.time() - t0
@@ -413,7 +434,7 @@ def main(argv=None):
     print(f"compile+first run: grad {t_compile_grad:.0f} s, value {t_compile_value:.0f} s", flush=True)
 
   t0 = time.time()
-  la_tuned, hist = tune(grad_fn, train, cons, steps=a.steps, lr=a.lr, lo=lo, hi=hi, progress=not a.quiet,
+  la_tuned, hist = tune(grad_fn, train, start, steps=a.steps, lr=a.lr, lo=lo, hi=hi, progress=not a.quiet,
                         params=P)
   t_tune = time.time() - t0
   t0 = time.time()
@@ -429,6 +450,9 @@ def main(argv=None):
     n = len(PA10_A_MAX_SHEET)
     candidates += [("tuned a_max, conservative decel", jnp.concatenate([la_tuned[:n], cons[n:]])),
                    ("conservative a_max, tuned decel", jnp.concatenate([cons[:n], la_tuned[n:]]))]
+  if a.start is not None:
+    candidates.append((f"adam start ({a.start} x sheet)", start))
+  candidates += probes
   results = {name: evaluate(value_fn, test, la, cfg.T, cfg.h, params=P) for name, la in candidates}
   t_eval = time.time() - t0
   table = _table(results)
