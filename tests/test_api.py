@@ -24,3 +24,23 @@ def test_core_does_not_import_mujoco():
       else:
         continue
       assert not any(n.split(".")[0] in ("mujoco", "envs") for n in names), f"{path.name} imports {names}"
+
+
+def test_readme_examples_run():
+  """The README's Python blocks run as written (in one namespace) and give finite commands in the box."""
+  import re
+
+  import numpy as np
+
+  text = (ROOT / "README.md").read_text()
+  blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
+  assert len(blocks) >= 2
+  ns = {}
+  for code in blocks:
+    exec(compile(code, "README.md", "exec"), ns)  # noqa: S102 -- our own README
+  assert np.all(np.isfinite(np.asarray(ns["qd"]))) and not np.any(np.asarray(ns["flag"]))
+  for name in ("qd1", "qd2"):
+    assert np.all(np.isfinite(np.asarray(ns[name])))
+  lim = ns["tight"]
+  assert np.all(np.asarray(lim.a_max) <= np.asarray(ns["limits"].a_max))
+  assert np.all(np.abs(np.asarray(ns["qd1"])) <= 0.01 * np.asarray(lim.a_max) + 1e-12)  # from rest
