@@ -166,10 +166,8 @@ def split_params(theta, params: str):
 
 def _named(theta, params: str) -> dict:
   """a_max / decel lists of a parameter vector (decel None in the "a_max" parameterisation)."""
-  _check_params(params)
-  x = np.exp(np.asarray(theta))
-  n = len(PA10_A_MAX_SHEET)
-  return dict(a_max=x[:n].tolist(), decel=None if params == "a_max" else x[n:].tolist())
+  a_max, decel = split_params(theta, params)
+  return dict(a_max=np.asarray(a_max).tolist(), decel=None if decel is None else np.asarray(decel).tolist())
 
 
 def set_a_max(ep, a_max):
@@ -345,10 +343,10 @@ def _plot(path, hist, rs_hist, title):
   ax[0].grid(alpha=0.3)
   A = np.array([h["a_max"] for h in hist]) / np.asarray(PA10_A_MAX_SHEET)
   has_decel = bool(hist) and hist[0].get("decel") is not None
+  D = np.array([h["decel"] for h in hist]) / np.asarray(PA10_A_MAX_SHEET) if has_decel else None
   for j in range(A.shape[1]):
     line, = ax[1].plot(ks, A[:, j], label=f"joint {j + 1}" + (" a_max" if has_decel and j == 0 else ""))
     if has_decel:
-      D = np.array([h["decel"] for h in hist]) / np.asarray(PA10_A_MAX_SHEET)
       ax[1].plot(ks, D[:, j], "--", color=line.get_color(), label="decel (dashed)" if j == 0 else None)
   ax[1].set_yscale("log")
   ax[1].set_xlabel("adam step")
