@@ -1,4 +1,4 @@
-"""Joint-space dynamics terms of a `Robot` with MJX (jittable, vmappable): M(q) and c(q, qd).
+"""Joint-space dynamics terms of a `Robot` with MJX (jittable, vmappable): M(q), c(q, qd), servo lags.
 
     M(q) qdd + c(q, qd) = tau_actuator,     c = qfrc_bias - qfrc_passive
 
@@ -6,15 +6,21 @@ M includes the motors' armature; c holds gravity, Coriolis and centrifugal force
 forces (joint damping). For the PA10 MJCF the gravity compensation is delivered by the actuators
 (actuatorgravcomp), so it is part of tau_actuator, whose TOTAL is clipped to the torque limits: gravity
 stays in c and consumes torque. These feed `qpjax.accel_limits.torque_accel_box`.
+
+The velocity servos (force = k_u ctrl - k_v qd, joint damping b) give each joint, alone, the first-order
+response M_jj qdd = k (u - qd) with k = k_v + b: the time constant tau_j = M_jj(q, payload) / k_j of the
+lag-aware bound (`qpjax.velocity_bounds(..., lag=...)`, `docs/lag_bounds.md`). `servo_time_constants`
+computes it from the model, `identify_lag` measures it from a simulated step response.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from mujoco import mjx
 
-from envs.robots import Robot
+from envs.robots import Robot, with_payload
 
 
 def mass_and_bias(robot: Robot, q: jax.Array, qd: jax.Array | None = None, model: mjx.Model | None = None):
@@ -32,6 +38,122 @@ def mass_and_bias(robot: Robot, q: jax.Array, qd: jax.Array | None = None, model
   d = mjx.rne(m, d)
   M = mjx.full_m(m, d)
   return M, d.qfrc_bias - d.qfrc_passive
+
+
+def servo_gains(robot: Robot) -> np.ndarray:
+  """(n,) net velocity gain k_j = k_v + b_j [N m s / rad] of each joint's velocity servo (host side).
+
+  The actuators must be affine velocity servos in joint order, force = k_u ctrl - k_v qd
+  (`gainprm[0]` = k_u, `biasprm[2]` = -k_v), fed forward for their joint's damping b (k_u = k_v + b), so
+  that the net torque is k (ctrl - qd) and a constant command is tracked without error.
+
+  Raises:
+    QpjaxError: the robot has other actuators.
+  """
+  from qpjax.errors import QpjaxError
+  m = robot.mj_model
+  n = robot.n
+  ok = (m.nu == n and np.all(m.actuator_trnid[:, 0] == np.arange(n)) and np.all(m.actuator_biastype == 1)
+        and np.allclose(m.actuator_biasprm[:, :2], 0.0))
+  if not ok:
+    raise QpjaxError(f"robot {robot.name!r}: servo_gains needs one affine velocity servo per joint, in order")
+  k = -m.actuator_biasprm[:, 2] + m.dof_damping
+  if not (np.all(k > 0) and np.allclose(m.actuator_gainprm[:, 0], k, rtol=1e-9)):
+    raise QpjaxError(f"robot {robot.name!r}: the servos must feed their damping forward (gain {m.actuator_gainprm[:, 0]}"
+                     f" vs k_v + b = {k})")
+  return np.asarray(k, dtype=float)
+
+
+def mass_matrix(robot: Robot, q: jax.Array, model: mjx.Model | None = None) -> jax.Array:
+  """M(q) (n, n), armature included; `model` overrides the robot's MJX model (e.g. a payload)."""
+  m = robot.mjx_model if model is None else model
+  q = jnp.asarray(q, m.body_mass.dtype)
+  d = mjx.make_data(m).replace(qpos=q)
+  d = mjx.kinematics(m, d)
+  d = mjx.com_pos(m, d)
+  d = mjx.crb(m, d)
+  return mjx.full_m(m, d)
+
+
+def servo_time_constants(robot: Robot, q: jax.Array, payload=0.0, payload_offset: float = 0.0) -> jax.Array:
+  r"""(n,) time constants :math:`\tau_j = M_{jj}(q, \text{payload}) / k_j` [s] of the velocity servos.
+
+  The first-order model of joint j with the other joints held: :math:`M_{jj}\ddot q_j = k_j (u_j - \dot q_j)`
+  (`servo_gains`). Jittable and differentiable in q and the payload mass.
+  """
+  k = jnp.asarray(servo_gains(robot))
+  M = mass_matrix(robot, q, with_payload(robot, payload, payload_offset))
+  return jnp.diagonal(M) / k.astype(M.dtype)
+
+
+def identify_lag(robot: Robot, q: jax.Array, payload=0.0, *, step: float = 0.01, duration: float = 0.3,
+                 dt: float | None = None, payload_offset: float = 0.0) -> jax.Array:
+  r"""(n,) servo time constants identified from simulated step responses (jittable).
+
+  For each joint j separately, from rest at q, the command of joint j steps to ``step`` [rad/s] (the others
+  are commanded 0) and the MJX model (its servos, torque limits and payload) is simulated for ``duration``
+  [s] at the physics timestep ``dt`` (default: the MJCF's). For a first-order response
+  :math:`\dot q = u (1 - e^{-t/\tau})` the area between command and response is :math:`u \tau`, so
+
+  .. math::  \hat\tau_j = \int_0^T (1 - \dot q_j(t) / u)\, dt
+
+  (a left Riemann sum over the physics steps, exact for the discretised first-order servo once T >> tau;
+  the coupling with the other servoed joints shows up as the difference to `servo_time_constants`). Keep
+  ``step`` small enough that the servo does not saturate its torque.
+  """
+  m = with_payload(robot, payload, payload_offset)
+  dt = robot.timestep if dt is None else float(dt)
+  m = m.replace(opt=m.opt.replace(timestep=jnp.asarray(dt, m.opt.timestep.dtype)))
+  n = robot.n
+  steps = int(round(duration / dt))
+  q = jnp.asarray(q, m.body_mass.dtype)
+
+  def one(j):
+    u = jnp.where(jnp.arange(n) == j, step, 0.0).astype(q.dtype)
+    d = mjx.make_data(m).replace(qpos=q, ctrl=u)
+
+    def body(d, _):
+      d = mjx.step(m, d)
+      return d, d.qvel[j]
+
+    _, v = jax.lax.scan(body, d, None, length=steps)
+    v = jnp.concatenate([jnp.zeros(1, v.dtype), v[:-1]])  # the velocity during each physics step
+    return dt * jnp.sum(1.0 - v / step)
+
+  return jax.vmap(one)(jnp.arange(n))
+
+
+def servo_lag_model(robot: Robot, *, scale: float = 1.0, drift: bool = True, payload_offset: float = 0.0):
+  r"""A runner `servo_model` (`envs.runner.run_episode`): the lag-aware bound's inputs at every step.
+
+  Returns ``servo_model(plant_state, plant_params) -> dict(lag=..., qd_meas=..., drift=...)`` for the dynamic
+  plant (`envs.plants.dynamic_plant`):
+
+  * ``lag`` = ``scale`` x `servo_time_constants` at the plant's current configuration with the episode's
+    payload (``scale`` >= 1 over-estimates the lag: conservative, `docs/lag_bounds.md`);
+  * ``qd_meas`` = the measured joint velocity (the plant's velocity at the start of the period);
+  * ``drift`` (with ``drift=True``) = the velocity disturbance the servo does not reject, observed from the
+    measurements of the last physics step: with :math:`M_{jj} \ddot q_j + D_j = k_j (u_j - \dot q_j)`
+    (:math:`D_j` the coupling, Coriolis and uncompensated torques),
+    :math:`\delta_j = -D_j / k_j = \tau_j \ddot q_j + \dot q_j - u_j` with the measured acceleration
+    and the command of the last period (a one-period-old estimate; the measured quantities a real arm
+    provides, no model of D).
+  """
+  from qpjax.errors import QpjaxError
+  if not (np.isfinite(scale) and scale >= 0):
+    raise QpjaxError(f"servo_lag_model: scale must be >= 0, got {scale!r}")
+  k = jnp.asarray(servo_gains(robot))
+
+  def servo_model(state, params):
+    M = mass_matrix(robot, state.q, with_payload(robot, params.payload, payload_offset))
+    tau = jnp.diagonal(M) / k.astype(M.dtype)
+    out = dict(lag=scale * tau, qd_meas=state.qd)
+    if drift:
+      d = state.data
+      out["drift"] = tau * d.qacc + d.qvel - d.ctrl
+    return out
+
+  return servo_model
 
 
 def torque_limits_model(robot: Robot, *, scale: float = 1.0, cap: bool = False, payload_offset: float = 0.0,
@@ -77,12 +199,19 @@ def torque_limits_model(robot: Robot, *, scale: float = 1.0, cap: bool = False, 
   return limits_model
 
 
-# Named limits models for sweeps (`experiments.sweep`: controller names like "qp@torque").
+# Named models for sweeps (`experiments.sweep`: controller names like "qp@torque", "qp@lag",
+# "qp@torque+lag"): limits models (configuration-dependent acceleration limits) ...
 LIMITS_MODELS = {
     "torque": dict(scale=1.0, cap=False),
     "torque80": dict(scale=0.8, cap=False),
     "torque50": dict(scale=0.5, cap=False),
     "torque_cap": dict(scale=1.0, cap=True),
+}
+# ... and servo models (the lag-aware bound's lag and measured velocity; only for the QP controller).
+SERVO_MODELS = {
+    "lag": dict(scale=1.0, drift=True),  # lead point + disturbance observer (the complete state feedback)
+    "lagonly": dict(scale=1.0, drift=False),  # the lead point alone (ablation)
+    "lag150": dict(scale=1.5, drift=True),  # 1.5 x the lag (conservative)
 }
 
 
@@ -92,3 +221,23 @@ def make_limits_model(robot: Robot, name: str, payload_offset: float = 0.0):
   if name not in LIMITS_MODELS:
     raise QpjaxError(f"unknown limits model {name!r}; known: {sorted(LIMITS_MODELS)}")
   return torque_limits_model(robot, payload_offset=payload_offset, **LIMITS_MODELS[name])
+
+
+def make_models(robot: Robot, spec: str | None, payload_offset: float = 0.0):
+  """(limits_model, servo_model) for a '+'-joined spec of `LIMITS_MODELS` / `SERVO_MODELS` names (at most
+  one of each; None or '' gives (None, None)), e.g. "torque+lag".
+
+  Raises:
+    QpjaxError: an unknown name, or two models of one kind.
+  """
+  from qpjax.errors import QpjaxError
+  limits_model = servo_model = None
+  for name in [x for x in (spec or "").split("+") if x]:
+    if name in LIMITS_MODELS and limits_model is None:
+      limits_model = make_limits_model(robot, name, payload_offset)
+    elif name in SERVO_MODELS and servo_model is None:
+      servo_model = servo_lag_model(robot, payload_offset=payload_offset, **SERVO_MODELS[name])
+    else:
+      raise QpjaxError(f"model spec {spec!r}: {name!r} is unknown or a second model of its kind; known limits "
+                       f"models {sorted(LIMITS_MODELS)}, servo models {sorted(SERVO_MODELS)}")
+  return limits_model, servo_model

@@ -1,6 +1,6 @@
 """Plants: how commanded joint velocities become motion (SPEC section 7).
 
-Two plants behind one interface, `Plant(init, step)`:
+Three plants behind one interface, `Plant(init, step)`:
 
 * `kinematic_plant(integration)` -- the paper's simulator. The command is clipped to the robot's TRUE
   acceleration limits (relative to the previously realised velocity) and then to its TRUE velocity limits
@@ -8,10 +8,15 @@ Two plants behind one interface, `Plant(init, step)`:
   (q += h qd) or by the linear ramp of SPEC section 2 (q += h (qd_prev + qd) / 2); a joint whose new
   position would pass a true position limit stops exactly there (its realised velocity is set to 0) and
   the event is counted.
+* `lag_plant(tau)` -- the reference plant of the lag-aware bound (`docs/lag_bounds.md`): per joint a
+  first-order velocity servo that saturates at the TRUE accelerations,
+  qdd = clip((u - qd) / tau, a_min, a_max), integrated exactly over the period with the command u held;
+  joints are not stopped; crossings (the extreme position inside the period) are recorded.
 * `dynamic_plant(robot, n_substeps)` -- `mjx.step` of the MJCF with its velocity servos and torque limits,
   `n_substeps` physics steps per control period (physics timestep h / n_substeps), joints unlimited in the
   simulator, contacts off, an optional payload at the flange (`envs.robots.with_payload`, traced). Joints
-  are not stopped; crossings of the true limits are recorded. Differentiable in forward and reverse mode.
+  are not stopped; crossings of the true limits are recorded at every physics substep (the worst excursion
+  inside the period), and so is torque saturation. Differentiable in forward and reverse mode.
 
 Both are pure functions of pytrees; batching by `jax.vmap`.
 """
@@ -23,11 +28,13 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from mujoco import mjx
 
 from envs.robots import Robot, with_payload
 from qpjax.errors import QpjaxError
 from qpjax.limits import JointLimits
+from qpjax.numerics import safe_div
 
 INTEGRATIONS = ("hold", "ramp")
 
@@ -65,14 +72,19 @@ class PlantEvents(NamedTuple):
   Attributes:
     hit: (n,) bool, the joint is at/over a true position limit after the step (kinematic: stopped there).
     crossing: (n,) >= 0, how far past the true limit [rad]: kinematic -- the distance the unconstrained
-      integration would have gone past it; dynamic -- the actual distance past it.
-    qd_exec: (n,) the velocity the plant executed [rad/s] (kinematic: the clipped command; dynamic: the
-      mean velocity over the period, (q_new - q) / h).
+      integration would have gone past it; lag and dynamic -- the largest distance past it at any time
+      (lag: exact) or physics substep (dynamic) inside the period.
+    qd_exec: (n,) the velocity the plant executed [rad/s] (kinematic: the clipped command; lag and dynamic:
+      the mean velocity over the period, (q_new - q) / h).
+    saturated: (n,) bool, the actuator could not do what was asked during the period: kinematic -- the
+      command was clipped by the true velocity / acceleration limits; lag -- the servo's acceleration was at
+      a true limit; dynamic -- the joint's total actuator torque was at its limit in some physics substep.
   """
 
   hit: jax.Array
   crossing: jax.Array
   qd_exec: jax.Array
+  saturated: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,6 +115,7 @@ def kinematic_step(limits: JointLimits, q: jax.Array, qd_prev: jax.Array, qd_cmd
   qd = jnp.clip(qd_cmd, qd_prev + h * limits.a_min, qd_prev + h * limits.a_max)
   qd = jnp.clip(qd, -limits.v_max, limits.v_max)
   qd = jnp.where(jnp.isfinite(qd), qd, 0.0)
+  saturated = qd != qd_cmd
   dq = h * qd if integration == "hold" else 0.5 * h * (qd_prev + qd)
   q_free = q + dq
   over = jnp.maximum(q_free - limits.q_max, 0.0)
@@ -110,7 +123,7 @@ def kinematic_step(limits: JointLimits, q: jax.Array, qd_prev: jax.Array, qd_cmd
   hit = (over > 0) | (under > 0)
   q_new = jnp.clip(q_free, limits.q_min, limits.q_max)
   qd_real = jnp.where(hit, 0.0, qd)
-  return q_new, qd_real, PlantEvents(hit=hit, crossing=over + under, qd_exec=qd)
+  return q_new, qd_real, PlantEvents(hit=hit, crossing=over + under, qd_exec=qd, saturated=saturated)
 
 
 def kinematic_plant(integration: str = "ramp") -> Plant:
@@ -130,20 +143,108 @@ def kinematic_plant(integration: str = "ramp") -> Plant:
   return Plant(init=init, step=step, name=f"kinematic-{integration}")
 
 
-def dynamic_step(model: mjx.Model, data: mjx.Data, qd_cmd: jax.Array, h, *, n_substeps: int) -> mjx.Data:
+def lag_step(limits: JointLimits, q: jax.Array, qd: jax.Array, u: jax.Array, tau: jax.Array, h):
+  r"""One period of the first-order saturating velocity servo, integrated exactly (the reference plant of
+  `docs/lag_bounds.md`).
+
+  .. math::
+     \ddot q = \mathrm{clip}((u - \dot q)/\tau,\ a_{min},\ a_{max}),
+
+  u held over the period. While the servo is saturated the velocity ramps at the limit; once
+  :math:`|u - \dot q| \le \tau |a|` it approaches u exponentially, and stays unsaturated (the error only
+  shrinks). tau = 0 is the rate-limited plant (the velocity ramps to u at the true acceleration).
+
+  Args:
+    limits: TRUE joint limits (a_min, a_max used; positions only for nothing here).
+    q, qd: (n,) position [rad] and velocity [rad/s] at the start of the period.
+    u: (n,) commanded velocity [rad/s]; tau: (n,) or () time constant [s] >= 0; h: period [s].
+
+  Returns:
+    (q_new, qd_new, q_top, q_bottom, saturated): the state at the end of the period, the largest and the
+    smallest position inside it (where the velocity changes sign), and whether it was saturated.
+  """
+  tau = jnp.broadcast_to(jnp.asarray(tau, q.dtype), q.shape)
+  e0 = u - qd
+  acc = jnp.where(e0 > tau * limits.a_max, limits.a_max, jnp.where(e0 < tau * limits.a_min, limits.a_min, 0.0))
+  sat = acc != 0
+  acc_s = jnp.where(sat, acc, 1.0)
+  t1 = jnp.minimum(jnp.where(sat, (e0 - tau * acc) / acc_s, 0.0), h)  # saturated phase
+  qd1 = qd + acc * t1
+  q1 = q + qd * t1 + 0.5 * acc * t1 * t1
+  t2 = h - t1  # exponential phase
+  tau_s = jnp.where(tau > 0, tau, 1.0)
+  decay = jnp.where(tau > 0, jnp.exp(-t2 / tau_s), 0.0)
+  e1 = u - qd1
+  qd_new = u - e1 * decay
+  q_new = q1 + u * t2 - e1 * tau * (1.0 - decay)
+  # extremes where the velocity crosses 0: in the ramp (t = -qd / acc), or in the exponential phase
+  # (qd(t) = u - e1 exp(-t / tau) = 0 at t = tau log(e1 / u) when e1 / u > 1)
+  tz = -qd / acc_s
+  in1 = sat & (tz > 0) & (tz < t1)
+  qz1 = q + qd * tz + 0.5 * acc * tz * tz
+  r = safe_div(e1, u)
+  tz2 = tau * jnp.log(jnp.where(r > 1, r, 2.0))
+  in2 = (r > 1) & (tau > 0) & (tz2 < t2)
+  qz2 = q1 + u * tz2 - e1 * tau * (1.0 - jnp.exp(-tz2 / tau_s))
+  cand = jnp.stack([q, q_new, jnp.where(in1, qz1, q), jnp.where(in2, qz2, q)])
+  return q_new, qd_new, jnp.max(cand, 0), jnp.min(cand, 0), sat
+
+
+def lag_plant(tau) -> Plant:
+  """The first-order saturating servo (`lag_step`) as a `Plant`; `tau` [s] () or (n,), >= 0 (closed over).
+
+  Its true accelerations are the episode's TRUE limits (`PlantParams.limits`); joints are not stopped.
+  """
+  tau_np = np.asarray(tau, dtype=float)
+  if not np.all(np.isfinite(tau_np)) or np.any(tau_np < 0):
+    raise QpjaxError(f"lag_plant: tau must be finite and >= 0 [s], got {tau!r}")
+
+  def init(q0, params: PlantParams, qd0=None) -> PlantState:
+    del params
+    q0 = jnp.asarray(q0)
+    return PlantState(q=q0, qd=jnp.zeros_like(q0) if qd0 is None else jnp.asarray(qd0))
+
+  def step(state: PlantState, qd_cmd, h, params: PlantParams):
+    lim = params.limits
+    q, qd, top, bottom, sat = lag_step(lim, state.q, state.qd, qd_cmd, jnp.asarray(tau_np, state.q.dtype), h)
+    crossing = jnp.maximum(jnp.maximum(top - lim.q_max, lim.q_min - bottom), 0.0)
+    ev = PlantEvents(hit=crossing > 0, crossing=crossing, qd_exec=(q - state.q) / h, saturated=sat)
+    return PlantState(q=q, qd=qd), ev
+
+  return Plant(init=init, step=step, name="lag")
+
+
+def dynamic_period(model: mjx.Model, data: mjx.Data, qd_cmd: jax.Array, h, *, n_substeps: int,
+                   torque_limits: jax.Array | None = None):
   """Advance the MJX model by one control period h [s] in `n_substeps` (static) equal physics steps.
 
   The velocity servos receive ctrl = qd_cmd [rad/s] (held over the period). Differentiable (scan of
   mjx.step; no constraints: joints unlimited, contacts off).
+
+  Returns:
+    (data, q_top (n,), q_bottom (n,), saturated (n,)): the data at the end of the period, the largest and
+    smallest joint positions over its physics substeps (and its start), and whether the total actuator
+    torque |qfrc_actuator| reached `torque_limits` in some substep (all False without limits).
   """
   model = model.replace(opt=model.opt.replace(timestep=jnp.asarray(h, model.opt.timestep.dtype) / n_substeps))
   data = data.replace(ctrl=jnp.asarray(qd_cmd, data.ctrl.dtype))
+  tl = None if torque_limits is None else jnp.asarray(torque_limits, data.qpos.dtype)
 
-  def body(d, _):
-    return mjx.step(model, d), None
+  def body(c, _):
+    d, top, bottom, sat = c
+    d = mjx.step(model, d)
+    if tl is not None:  # the force mjx.step applied, computed at the substep's start
+      sat = sat | (jnp.abs(d.qfrc_actuator) >= tl * (1.0 - 1e-9))
+    return (d, jnp.maximum(top, d.qpos), jnp.minimum(bottom, d.qpos), sat), None
 
-  data, _ = jax.lax.scan(body, data, None, length=n_substeps)
-  return data
+  c0 = (data, data.qpos, data.qpos, jnp.zeros(data.qpos.shape, bool))
+  (data, top, bottom, sat), _ = jax.lax.scan(body, c0, None, length=n_substeps)
+  return data, top, bottom, sat
+
+
+def dynamic_step(model: mjx.Model, data: mjx.Data, qd_cmd: jax.Array, h, *, n_substeps: int) -> mjx.Data:
+  """`dynamic_period` without the extremes: the `mjx.Data` after one control period."""
+  return dynamic_period(model, data, qd_cmd, h, n_substeps=n_substeps)[0]
 
 
 def dynamic_plant(robot: Robot, n_substeps: int = 5, payload_offset: float = 0.0) -> Plant:
@@ -172,12 +273,12 @@ def dynamic_plant(robot: Robot, n_substeps: int = 5, payload_offset: float = 0.0
 
   def step(state: PlantState, qd_cmd, h, params: PlantParams):
     m = with_payload(robot, params.payload, payload_offset)
-    d = dynamic_step(m, state.data, qd_cmd, h, n_substeps=n_substeps)
+    d, top, bottom, sat = dynamic_period(m, state.data, qd_cmd, h, n_substeps=n_substeps,
+                                         torque_limits=robot.torque_limits)
     q, qd = d.qpos, d.qvel
     lim = params.limits
-    over = jnp.maximum(q - lim.q_max, 0.0)
-    under = jnp.maximum(lim.q_min - q, 0.0)
-    ev = PlantEvents(hit=(over > 0) | (under > 0), crossing=over + under, qd_exec=(q - state.q) / h)
+    crossing = jnp.maximum(jnp.maximum(top - lim.q_max, lim.q_min - bottom), 0.0)
+    ev = PlantEvents(hit=crossing > 0, crossing=crossing, qd_exec=(q - state.q) / h, saturated=sat)
     return PlantState(q=q, qd=qd, data=d), ev
 
   return Plant(init=init, step=step, name=f"dynamic-{n_substeps}")

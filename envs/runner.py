@@ -11,9 +11,12 @@ runs the cube scene (`envs.ibvs`) on a plant (`envs.plants`). One control step, 
    with `latency` on, the controller gets the previous step's measurement (the first step: the current);
 3. the task uses the controller's models: f_est = f * focal_scale, Z_est = Z * depth_scale;
    A = L_s(s_meas, Z_est, f_est) V J, b = -lam (s_meas - s*)   (SPEC section 5);
-4. qd = controller(limits_est, q, qd_prev_cmd, A, b, h, J=J), where limits_est is the episode's estimate
-   `ep.limits`, or, with a `limits_model`, `limits_model(ep.limits, plant_state, plant_params)` evaluated
-   at the current state (e.g. configuration-dependent acceleration limits, `envs.dynamics.torque_limits_model`);
+4. qd = controller(limits_est, q, qd_prev_cmd, A, b, h, J=J, **servo), where limits_est is the episode's
+   estimate `ep.limits`, or, with a `limits_model`, `limits_model(ep.limits, plant_state, plant_params)`
+   evaluated at the current state (e.g. configuration-dependent acceleration limits,
+   `envs.dynamics.torque_limits_model`), and `servo` is empty or, with a `servo_model`, the keywords
+   `servo_model(plant_state, plant_params)` returns (e.g. the lag-aware bound's ``lag`` and ``qd_meas``,
+   `envs.dynamics.servo_lag_model`; only controllers that take them, i.e. `qpjax.qp_control`);
 5. the plant executes qd for h seconds against the TRUE limits.
 
 Every per-episode quantity is a traced leaf of `Episode` (vmappable, differentiable where it makes
@@ -97,6 +100,8 @@ class Metrics(NamedTuple):
     track_error: (n,) max over steps of |qd_real - qd_cmd| [rad/s]: the realised velocity at the end of the
       period vs the command (kinematic plant: the clipping by the true limits and stops; dynamic plant:
       the servo's lag and torque saturation).
+    saturation: (n,) int32, periods in which the plant reported the joint's actuator saturated
+      (`PlantEvents.saturated`: dynamic plant -- the total torque at its limit in some physics substep).
   """
 
   success: jax.Array
@@ -116,6 +121,7 @@ class Metrics(NamedTuple):
   nonfinite: jax.Array
   fallbacks: jax.Array
   track_error: jax.Array
+  saturation: jax.Array
 
 
 class Trace(NamedTuple):
@@ -229,14 +235,16 @@ class _Carry(NamedTuple):
   nonfinite: jax.Array
   fallbacks: jax.Array
   track: jax.Array
+  sat: jax.Array
 
 
 LimitsModel = Callable[[JointLimits, Any, PlantParams], JointLimits]
+ServoModel = Callable[[Any, PlantParams], dict]
 
 
 def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: int, plant: Plant | None = None,
-                tol_px: float = 1.0, stride: int = 0,
-                limits_model: LimitsModel | None = None) -> tuple[Metrics, Trace | None]:
+                tol_px: float = 1.0, stride: int = 0, limits_model: LimitsModel | None = None,
+                servo_model: ServoModel | None = None) -> tuple[Metrics, Trace | None]:
   """Run one episode of T control steps (jittable; vmap over `ep` for a batch).
 
   Args:
@@ -249,6 +257,8 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
     stride: 0 = no traces; else record every `stride`-th step (T must be a multiple of stride).
     limits_model: optional `(limits_est, plant_state, plant_params) -> JointLimits`, the limits the
       controller gets at each step (state-dependent estimates); default: `ep.limits` every step.
+    servo_model: optional `(plant_state, plant_params) -> dict` of extra controller keywords at each step
+      (e.g. ``lag`` and ``qd_meas`` of `qpjax.qp_control`); default: none.
 
   Returns:
     (Metrics, Trace or None).
@@ -280,7 +290,8 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
     A, b = ibvs.task(scene, obs, ep.s_star, s=s_used, Z_est=obs.Z * ep.depth_scale,
                      f_est=scene.f * ep.focal_scale, lam=ep.lam)
     lim_est = ep.limits if limits_model is None else limits_model(ep.limits, c.plant, params)
-    qd, info = controller(lim_est, q, c.qd_cmd, A, b, h, J=obs.kin.jac)
+    servo = {} if servo_model is None else servo_model(c.plant, params)
+    qd, info = controller(lim_est, q, c.qd_cmd, A, b, h, J=obs.kin.jac, **servo)
     pstate, ev = plant.step(c.plant, qd, h, params)
 
     err, dev, vis = image_terms(obs)
@@ -299,7 +310,8 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
         out=c.out + (~vis).astype(jnp.int32),
         nonfinite=c.nonfinite + (~finite).astype(jnp.int32),
         fallbacks=c.fallbacks + jnp.asarray(info.fallback).astype(jnp.int32),
-        track=jnp.maximum(c.track, jnp.abs(pstate.qd - qd)))
+        track=jnp.maximum(c.track, jnp.abs(pstate.qd - qd)),
+        sat=c.sat + ev.saturated.astype(jnp.int32))
     return c, Trace(q=q, qd=qd, s=obs.s, err=err)
 
   zn = jnp.zeros(n, dtype=s0.dtype)
@@ -307,7 +319,8 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
               conv_step=jnp.asarray(T + 1, jnp.int32), sq_err=jnp.zeros((), s0.dtype),
               hits=jnp.zeros(n, jnp.int32), worst=zn, cross_sum=jnp.zeros((), s0.dtype), vviol=zn, aviol=zn,
               dev_max=jnp.zeros(k, s0.dtype), dev_sum=jnp.zeros(k, s0.dtype), out=jnp.zeros((), jnp.int32),
-              nonfinite=jnp.zeros((), jnp.int32), fallbacks=jnp.zeros((), jnp.int32), track=zn)
+              nonfinite=jnp.zeros((), jnp.int32), fallbacks=jnp.zeros((), jnp.int32), track=zn,
+              sat=jnp.zeros(n, jnp.int32))
   ts = jnp.arange(T, dtype=jnp.int32)
   if stride:
     def chunk(c, tt):
@@ -329,17 +342,18 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
       vel_violation=jnp.maximum(c.vviol, 0.0), acc_violation=jnp.maximum(c.aviol, 0.0),
       line_dev_max=jnp.maximum(c.dev_max, dev_T), line_dev_mean=(c.dev_sum + dev_T) / (T + 1),
       out_of_image=c.out + (~vis_T).astype(jnp.int32), nonfinite=c.nonfinite + (~finite_T).astype(jnp.int32),
-      fallbacks=c.fallbacks, track_error=c.track)
+      fallbacks=c.fallbacks, track_error=c.track, saturation=c.sat)
   return metrics, trace
 
 
 def make_runner(scene: ibvs.IbvsScene, controller: Callable, *, T: int, plant: Plant | None = None,
                 tol_px: float = 1.0, stride: int = 0, batched: bool = True,
-                limits_model: LimitsModel | None = None) -> Callable[[Episode], tuple]:
+                limits_model: LimitsModel | None = None,
+                servo_model: ServoModel | None = None) -> Callable[[Episode], tuple]:
   """A jitted `episodes -> (Metrics, Trace | None)`; vmapped over a leading batch axis when `batched`.
 
   Compile once per (T, batch shape); reuse the returned function.
   """
   fn = functools.partial(run_episode, scene, controller, T=T, plant=plant, tol_px=tol_px, stride=stride,
-                         limits_model=limits_model)
+                         limits_model=limits_model, servo_model=servo_model)
   return jax.jit(jax.vmap(fn) if batched else fn)

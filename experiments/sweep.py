@@ -1,10 +1,10 @@
 """Monte Carlo robustness sweep (SPEC section 9): every controller on the SAME randomised IBVS episodes.
 
-    /work/venv/bin/python -m experiments.sweep                          # CPU-sized default, all controllers
-    /work/venv/bin/python -m experiments.sweep --episodes 100000 --controllers qp --out results/sweep_1e5 \
+    python -m experiments.sweep                          # CPU-sized default, all controllers
+    python -m experiments.sweep --episodes 100000 --controllers qp --out results/sweep_1e5 \
         --set accel_ratio_min=1 accel_ratio_max=1                       # exact acceleration estimates
-    /work/venv/bin/python -m experiments.sweep --config sweep.json      # a JSON file of the same keys
-    /work/venv/bin/python -m experiments.sweep --report-only --out results/sweep
+    python -m experiments.sweep --config sweep.json      # a JSON file of the same keys
+    python -m experiments.sweep --report-only --out results/sweep
 
 Episodes come from `envs.sampling` (start / target configuration, focal-length error, depth-estimate
 error, feature noise, one-step latency, true / estimated acceleration limits, payload, control period);
@@ -163,12 +163,17 @@ def run(args: argparse.Namespace) -> dict:
   from envs import dynamics
   names = [c for c in args.controllers.split(",") if c]
   split = {c: (c.split("@", 1) + [None])[:2] for c in names}
-  bad = [c for c, (ctrl, lm) in split.items()
-         if ctrl not in qpjax.CONTROLLERS or (lm is not None and lm not in dynamics.LIMITS_MODELS)]
+  scene = ibvs.make_ibvs_scene()
+  models = {}
+  bad = [c for c, (ctrl, _) in split.items() if ctrl not in qpjax.CONTROLLERS]
   if bad or not names:
     raise QpjaxError(f"unknown controller(s) {bad}; known: {sorted(qpjax.CONTROLLERS)}, optionally "
-                     f"'@' + a limits model of {sorted(dynamics.LIMITS_MODELS)}")
-  scene = ibvs.make_ibvs_scene()
+                     f"'@' + models joined by '+': limits models {sorted(dynamics.LIMITS_MODELS)}, servo "
+                     f"models {sorted(dynamics.SERVO_MODELS)} (QP only)")
+  for c, (ctrl, spec) in split.items():
+    models[c] = dynamics.make_models(scene.robot, spec)
+    if models[c][1] is not None and qpjax.CONTROLLERS[ctrl] is not qpjax.qp_control:
+      raise QpjaxError(f"controller {c!r}: servo models (lag) need the QP controller")
   cfg = sampling.make_config(**args.sampling)
   sampling.check_config(scene, cfg)
   substeps = args.substeps or max(1, math.ceil(float(cfg.h_max) / 0.002 - 1e-9))
@@ -198,7 +203,7 @@ def run(args: argparse.Namespace) -> dict:
                                    n_replicated=1)
   runners = {n: sharding.shard_batched(jax.vmap(functools.partial(
       runner.run_episode, scene, qpjax.CONTROLLERS[split[n][0]], T=args.steps, plant=plant, tol_px=args.tol_px,
-      limits_model=None if split[n][1] is None else dynamics.make_limits_model(scene.robot, split[n][1]))), mesh)
+      limits_model=models[n][0], servo_model=models[n][1])), mesh)
       for n in names}
 
   n_chunks = -(-args.episodes // args.chunk)
@@ -314,6 +319,8 @@ def episode_table(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
               nonfinite=m("nonfinite"), fallbacks=m("fallbacks"))
   if "m_track_error" in data:  # chunks written before the metric existed lack it
     cols["track_error"] = m("track_error").max(-1)
+  if "m_saturation" in data:
+    cols["saturation"] = m("saturation").max(-1)
   return cols
 
 

@@ -20,6 +20,10 @@ The braking deceleration of the position bound is, by default, the acceleration
 estimate itself (|a_min| toward the upper limit, a_max toward the lower); the option
 ``decel`` of `velocity_bounds` gives it a separate estimate.
 
+For a servo that lags the command (time constant tau, measured velocity qd_meas), the
+options ``lag`` and ``qd_meas`` of `velocity_bounds` take the position bound at the lead
+point q + tau qd_meas, where the joint is heading (``docs/lag_bounds.md``).
+
 Conflicts (lo > hi, after an external push or a bad estimate) are resolved by
 priority: position, then acceleration, then velocity. The returned box always has
 lo <= hi, is finite, and never lets a joint cross a position limit.
@@ -126,28 +130,30 @@ def _meet(lo, hi, lo_by, hi_by, c_lo, c_hi, c_lab):
   return out_lo, out_hi, out_lo_by, out_hi_by, above | below
 
 
-def _check_decel(decel, shape):
-  """Shape check always; positivity/finiteness only for concrete values (not tracers)."""
+def _check_per_joint(name: str, x, shape, *, minimum: float | None, strict: bool = False) -> None:
+  """A per-joint option: shape check always; finiteness and ``x > minimum`` (``strict``) or
+  ``x >= minimum`` only for concrete values (tracers are not checked: no exceptions inside jit)."""
   try:
-    ok = np.broadcast_shapes(np.shape(decel), tuple(shape)) == tuple(shape)
+    ok = np.broadcast_shapes(np.shape(x), tuple(shape)) == tuple(shape)
   except ValueError:
     ok = False
   if not ok:
-    raise QpjaxError(f"velocity_bounds: decel {np.shape(decel)} must broadcast to the joints {tuple(shape)}")
-  if isinstance(decel, jax.core.Tracer):
+    raise QpjaxError(f"velocity_bounds: {name} {np.shape(x)} must broadcast to the joints {tuple(shape)}")
+  if isinstance(x, jax.core.Tracer) or minimum is None:
     return
   try:
-    arr = np.asarray(decel, dtype=np.float64)
+    arr = np.asarray(x, dtype=np.float64)
   except (TypeError, ValueError):
-    raise QpjaxError(f"velocity_bounds: decel must be numeric, got {decel!r}") from None
-  bad = ~(np.isfinite(arr) & (arr > 0))
+    raise QpjaxError(f"velocity_bounds: {name} must be numeric, got {x!r}") from None
+  bad = ~(np.isfinite(arr) & ((arr > minimum) if strict else (arr >= minimum)))
   if np.any(bad):
     where = f" (joint {np.argwhere(bad)[0].tolist()})" if arr.ndim else ""
-    raise QpjaxError(f"velocity_bounds: decel must be positive and finite{where}, got {decel!r}")
+    what = "positive" if strict and minimum == 0 else f">= {minimum}"
+    raise QpjaxError(f"velocity_bounds: {name} must be {what} and finite{where}, got {x!r}")
 
 
 def velocity_bounds(limits: JointLimits, q: jax.Array, qd_prev: jax.Array, h,
-                    variant: str = "paper", decel=None):
+                    variant: str = "paper", decel=None, lag=None, qd_meas=None, drift=None):
   r"""The box [lo, hi] on the next commanded joint velocity (SPEC section 2).
 
   .. math::
@@ -185,6 +191,36 @@ def velocity_bounds(limits: JointLimits, q: jax.Array, qd_prev: jax.Array, h,
   the plant has. Both checked in `tests/test_bounds.py` (kinematic hold/ramp plant
   realising at most the true accelerations, worst-case commands).
 
+  **Lag-aware state feedback** (``lag``, ``qd_meas``, ``drift``; beyond the paper;
+  derivation and conditions in ``docs/lag_bounds.md``). A velocity servo does not realise
+  the command within the period. Modelled per joint as the first-order servo
+  :math:`\ddot q = \mathrm{clip}((u + \delta - \dot q)/\tau,\ a_{min}, a_{max})` with time
+  constant :math:`\tau` = ``lag`` and a velocity disturbance :math:`\delta` = ``drift``
+  that the servo does not reject (coupling and friction torques over its gain: in steady
+  state the joint moves at :math:`u + \delta`), the *lead point*
+  :math:`p = q + \tau \dot q` obeys :math:`\dot p = u + \delta` exactly while the servo
+  is not saturated, and :math:`q` never passes a bound that :math:`p` respects. The
+  position bounds are therefore taken at the lead point (one-sided, so that
+  over-estimating :math:`\tau` stays conservative) and for the effective command
+  :math:`u + \delta`:
+
+  .. math::
+     d_+ = q_{max} - q - \tau \max(\dot q_m, 0), \quad
+     d_- = q - q_{min} - \tau \max(-\dot q_m, 0), \\
+     hi_{pos} = P(d_+) - \delta, \quad lo_{pos} = -P(d_-) - \delta,
+
+  with :math:`\dot q_m` = ``qd_meas``, the measured velocity at the start of the
+  period. A joint whose lead point is beyond a limit (:math:`d < 0`: a push, a model
+  error) is commanded back to it in one period instead of only being held at 0:
+  :math:`P(d) = d / h` there (continuous with :math:`P(0) = 0`); both position bounds
+  are kept within :math:`[-v_{max}, v_{max}]` and win conflicts as the position bound
+  always does. No crossing of that reference plant when ``lag`` >= the true
+  :math:`\tau`, ``drift`` is the true :math:`\delta`, the
+  braking deceleration (``decel`` or the acceleration estimate) <= the true one, q and
+  :math:`\dot q` measured at the start of every period and the command held over it
+  (checked in `tests/test_bounds.py` on 20,000 joints x 3,000 steps). ``lag=None,
+  qd_meas=None, drift=None`` (the default) is the paper's bound, bit for bit.
+
   Args:
     limits: `JointLimits` (n,).
     q: joint positions (n,) [rad].
@@ -196,6 +232,17 @@ def velocity_bounds(limits: JointLimits, q: jax.Array, qd_prev: jax.Array, h,
       e.g. for tuning; concrete non-positive or non-finite values raise `QpjaxError`).
       None (default): :math:`|a_{min}|` for the upper side and :math:`a_{max}` for the
       lower side.
+    lag: optional servo time constant :math:`\tau` [s] >= 0, scalar or (n,) (traced
+      values allowed; concrete negative or non-finite values raise `QpjaxError`).
+      Giving any of ``lag``, ``qd_meas``, ``drift`` switches on the state-feedback
+      bound; a missing ``lag`` or ``drift`` is 0.
+    qd_meas: optional (n,) measured joint velocity at the start of the period [rad/s];
+      default ``qd_prev``. A non-finite entry makes that joint's box the fallback
+      (decelerate toward 0), like a non-finite ``q``.
+    drift: optional velocity disturbance :math:`\delta` [rad/s], scalar or (n,): the
+      velocity error the servo does not reject (an estimate, e.g.
+      :math:`\tau \ddot q_m + \dot q_m - u_{prev}` from the measured acceleration, or
+      a bound on it); non-finite entries count as 0.
 
   Returns:
     (lo, hi, info): lo <= hi, both (n,) and finite; info a `BoundInfo`.
@@ -206,6 +253,12 @@ def velocity_bounds(limits: JointLimits, q: jax.Array, qd_prev: jax.Array, h,
     >>> lo, hi, info = qpjax.velocity_bounds(lim, jnp.array([0.999]), jnp.zeros(1), 0.01)
     >>> bool(hi[0] < 0.3), int(info.hi_by[0]) == qpjax.Limit.POSITION
     (True, True)
+    >>> # a servo lagging by 30 ms and moving at 0.5 rad/s: the lead point is 15 mm further on
+    >>> q, qd = jnp.array([0.97]), jnp.array([0.5])
+    >>> _, hi_lag, _ = qpjax.velocity_bounds(lim, q, qd, 0.01, lag=0.03, qd_meas=qd)
+    >>> _, hi_0, _ = qpjax.velocity_bounds(lim, q, qd, 0.01)
+    >>> round(float(hi_lag[0]), 3), round(float(hi_0[0]), 3)
+    (0.4, 0.6)
   """
   check_period(h)
   if variant not in VARIANTS:
@@ -215,18 +268,44 @@ def velocity_bounds(limits: JointLimits, q: jax.Array, qd_prev: jax.Array, h,
   if q.shape != limits.q_min.shape or qd_prev.shape != limits.q_min.shape:
     raise QpjaxError(
         f"velocity_bounds: q {q.shape} and qd_prev {qd_prev.shape} must match the limits {limits.q_min.shape}")
+  feedback = lag is not None or qd_meas is not None or drift is not None  # static: state feedback
   q_ok = jnp.isfinite(q)
   qd_ok = jnp.isfinite(qd_prev)
   qd_prev = jnp.where(qd_ok, qd_prev, 0.0)
   q_safe = jnp.where(q_ok, q, 0.5 * (limits.q_min + limits.q_max))
+  d_hi, d_lo = limits.q_max - q_safe, q_safe - limits.q_min
+  if feedback:
+    v = qd_prev if qd_meas is None else jnp.asarray(qd_meas)
+    if v.shape != q.shape:
+      raise QpjaxError(f"velocity_bounds: qd_meas {v.shape} must match the limits {limits.q_min.shape}")
+    v_ok = jnp.isfinite(v)
+    q_ok = q_ok & v_ok  # an unknown velocity is an unknown lead point: the fallback box
+    v = jnp.where(v_ok, v, 0.0)
+    if lag is not None:
+      _check_per_joint("lag", lag, q.shape, minimum=0.0)
+      tau = jnp.asarray(lag, dtype=jnp.result_type(limits.q_max))
+      d_hi = d_hi - tau * jnp.maximum(v, 0.0)
+      d_lo = d_lo - tau * jnp.maximum(-v, 0.0)
 
   if decel is None:
     dec_hi, dec_lo = -limits.a_min, limits.a_max
   else:
-    _check_decel(decel, q.shape)
+    _check_per_joint("decel", decel, q.shape, minimum=0.0, strict=True)
     dec_hi = dec_lo = jnp.broadcast_to(jnp.asarray(decel, dtype=jnp.result_type(limits.a_max)), q.shape)
-  p_hi = position_speed(limits.q_max - q_safe, dec_hi, h, variant)
-  p_lo = -position_speed(q_safe - limits.q_min, dec_lo, h, variant)
+  p_hi = position_speed(d_hi, dec_hi, h, variant)
+  p_lo = -position_speed(d_lo, dec_lo, h, variant)
+  if feedback:
+    # Lead point beyond a limit: back to it in one period; the effective command is u + drift; at most the
+    # velocity limit. (When the lead is longer than the range and both sides are beyond, the upper side wins.)
+    if drift is None:
+      dr = jnp.zeros(q.shape, q.dtype)
+    else:
+      _check_per_joint("drift", drift, q.shape, minimum=None)
+      dr = jnp.broadcast_to(jnp.asarray(drift, q.dtype), q.shape)
+      dr = jnp.where(jnp.isfinite(dr), dr, 0.0)
+    p_hi = jnp.maximum(jnp.where(d_hi < 0, d_hi / h, p_hi) - dr, -limits.v_max)
+    p_lo = jnp.minimum(jnp.where(d_lo < 0, -d_lo / h, p_lo) - dr, limits.v_max)
+    p_lo = jnp.minimum(p_lo, p_hi)
   a_lo = qd_prev + h * limits.a_min
   a_hi = qd_prev + h * limits.a_max
 

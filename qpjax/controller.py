@@ -53,7 +53,7 @@ class ControlInfo(NamedTuple):
 
 def qp_control(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, weights=None,
                eps: float = DEFAULT_EPS, iters: int = DEFAULT_ITERS, variant: str = "paper",
-               active0=None, decel=None):
+               active0=None, decel=None, lag=None, qd_meas=None, drift=None):
   """One control step of the QP controller (Ellekilde et al. 2007).
 
   Args:
@@ -72,6 +72,16 @@ def qp_control(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, weights=None
     decel: optional braking deceleration [rad/s^2] > 0 of the position bound (scalar or
       (n,), both sides), separate from the acceleration box; None: |a_min| / a_max as
       in SPEC section 2 (see `qpjax.velocity_bounds`).
+    lag: optional servo time constant [s] >= 0 (scalar or (n,)): the position bound is
+      taken at the lead point q + lag * qd_meas (see `qpjax.velocity_bounds`); pass it,
+      with ``qd_meas``, on any robot whose velocity servo does not realise the command
+      within the period.
+    qd_meas: optional (n,) measured joint velocity at the start of the period [rad/s]
+      (default ``qd_prev``); giving it, ``lag`` or ``drift`` switches on the state-feedback
+      bound.
+    drift: optional (n,) or () velocity disturbance [rad/s] the servo does not reject (its
+      steady-state velocity error); the position bound limits the effective command
+      u + drift (see `qpjax.velocity_bounds`).
 
   Returns:
     (qd, info): qd (n,) inside the box and finite; info a `ControlInfo`.
@@ -88,7 +98,8 @@ def qp_control(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, weights=None
   A = jnp.asarray(A)
   if A.ndim != 2 or A.shape[1] != limits.q_min.shape[-1]:
     raise QpjaxError(f"qp_control: A must be (m, {limits.q_min.shape[-1]}), got {A.shape}")
-  lo, hi, binfo = velocity_bounds(limits, q, qd_prev, h, variant=variant, decel=decel)
+  lo, hi, binfo = velocity_bounds(limits, q, qd_prev, h, variant=variant, decel=decel, lag=lag,
+                                     qd_meas=qd_meas, drift=drift)
   qd_prev = jnp.asarray(qd_prev)
   x0 = jnp.where(jnp.isfinite(qd_prev), qd_prev, 0.0)
   qd, sinfo = solve_box_lsq(A, b, lo, hi, weights=weights, eps=eps, iters=iters, x0=x0,

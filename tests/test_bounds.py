@@ -375,3 +375,223 @@ def test_invalid_decel_raises_and_traced_decel_is_unchecked():
   assert np.all(np.isfinite(np.asarray(f(jnp.full(3, 2.0)))))
   hs = jax.vmap(f)(jnp.array([[1.0, 2.0, 4.0], [8.0, 16.0, 32.0]]))
   assert hs.shape == (2, 3) and np.all(np.isfinite(np.asarray(hs)))
+
+
+# ------------------------------------------------------------------ lag-aware state feedback (lag, qd_meas)
+def _lag_joints(seed, n, tau_max=5.0):
+  """Random joints as `_random_joints`, plus a true servo time constant tau ~ U(0, tau_max h)."""
+  lim, h, q0 = _random_joints(seed, n=n)
+  tau = jnp.asarray(np.random.default_rng(seed + 1000).uniform(0.0, tau_max, n)) * h
+  return lim, h, q0, tau
+
+
+def _simulate_lag(lim, true_lim, h, q0, tau_true, lag, policy, *, decel=None, steps=STEPS, seed=0,
+                  disturbance=None, drift=None):
+  """Worst-case commands at the box of `lim` (lag-aware when `lag` is not None, measured velocity = the
+  plant's) on the first-order saturating servo `envs.plants.lag_step` with the accelerations of `true_lim`
+  and an optional constant velocity disturbance (the servo then tracks u + disturbance).
+  Returns (worst crossing inside any period, closest approach to q_max, to q_min as range fractions)."""
+  from envs.plants import lag_step
+  dist = 0.0 if disturbance is None else disturbance
+
+  def step(c, key):
+    q, v, cmd, worst, lo_used, hi_used = c
+    kw = {} if lag is None else dict(lag=lag, qd_meas=v, drift=drift)
+    lo, hi, _ = qpjax.velocity_bounds(lim, q, cmd, h, decel=decel, **kw)
+    u = jax.random.uniform(key, q.shape)
+    qd = {"top": hi, "bottom": lo, "bang": jnp.where(u < 0.5, lo, hi), "random": lo + u * (hi - lo)}[policy]
+    q, v, top, bottom, _ = lag_step(true_lim, q, v, qd + dist, tau_true, h)
+    cross = jnp.maximum(top - lim.q_max, lim.q_min - bottom)
+    span = lim.q_max - lim.q_min
+    return (q, v, qd, jnp.maximum(worst, cross), jnp.minimum(lo_used, (bottom - lim.q_min) / span),
+            jnp.maximum(hi_used, (top - lim.q_min) / span)), None
+
+  n = q0.shape[0]
+  z = jnp.zeros(n)
+  init = (q0, z, z, jnp.full(n, -jnp.inf), jnp.full(n, jnp.inf), jnp.full(n, -jnp.inf))
+  keys = jax.random.split(jax.random.PRNGKey(seed), steps)
+  out, _ = jax.jit(lambda c, k: jax.lax.scan(step, c, k))(init, keys)
+  worst, lo_used, hi_used = (np.asarray(x) for x in out[3:])
+  return worst, 1.0 - lo_used, hi_used
+
+
+def _stack3(x):
+  return jnp.concatenate([x, x, x])
+
+
+@pytest.mark.parametrize("policy", ["top", "bottom", "bang", "random"])
+def test_lag_bound_never_crosses_on_the_lag_plant(policy):
+  """20,000 joints x 3,000 steps, tau_true ~ U(0, 5h), random h, v_max, asymmetric a_min / a_max, each joint
+  three times: with lag = tau_true, with an over-estimate lag = tau_true * U(1, 3) + U(0, 5) h, and with
+  lag = 0, which is the paper's (lag=None) bound until a joint crosses (test_lag_zero_is_the_paper_bound_...)
+  and which the same plant makes cross (so the test discriminates)."""
+  lim1, h1, q01, tau1 = _lag_joints(31, N_JOINTS)
+  n = N_JOINTS
+  rng = np.random.default_rng(32)
+  over = tau1 * jnp.asarray(rng.uniform(1, 3, n)) + jnp.asarray(rng.uniform(0, 5, n)) * h1
+  lim = jax.tree.map(_stack3, lim1)
+  h, q0, tau = _stack3(h1), _stack3(q01), _stack3(tau1)
+  lag = jnp.concatenate([tau1, over, jnp.zeros(n)])
+  worst, near_lo, near_hi = _simulate_lag(lim, lim, h, q0, tau, lag, policy)
+  rng_ = np.asarray(_stack3(lim1.q_max - lim1.q_min))
+  crossed = worst > 1e-12 * rng_
+  exact, overest, paper = crossed[:n], crossed[n:2 * n], crossed[2 * n:]
+  assert exact.sum() == 0, f"lag = tau_true: {exact.sum()} crossings, worst {worst[:n].max()}"
+  assert overest.sum() == 0, f"lag > tau_true: {overest.sum()} crossings, worst {worst[n:2 * n].max()}"
+  assert paper.mean() > 0.2, f"the lag-free bound should cross on the lag plant, {paper.mean()}"
+  if policy == "top":  # the exact lag does not waste the range
+    assert np.median(near_hi[:n]) > 0.95
+  if policy == "bottom":
+    assert np.median(near_lo[:n]) > 0.95
+
+
+def test_lag_zero_is_the_paper_bound_inside_the_limits():
+  """lag = 0 (state feedback on, lead point = q): the paper's box wherever the joint is inside its limits;
+  lag=None, qd_meas=None is the default call."""
+  lim, q, qd, h, rng = _random_box_states(33, 50_000)
+  ref = qpjax.velocity_bounds(lim, q, qd, h)
+  out = qpjax.velocity_bounds(lim, q, qd, h, lag=0.0, qd_meas=jnp.asarray(rng.normal(size=q.shape[0])))
+  same = qpjax.velocity_bounds(lim, q, qd, h, lag=None, qd_meas=None)
+  for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(same)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  inside = np.asarray((q <= lim.q_max) & (q >= lim.q_min))
+  assert inside.mean() > 0.8
+  for a, b in zip(ref[:2], out[:2]):
+    np.testing.assert_array_equal(np.asarray(a)[inside], np.asarray(b)[inside])
+
+
+def test_lag_bound_with_true_accelerations_unlike_the_estimates():
+  """The guarantee needs the braking deceleration (decel) to be available, not the acceleration box to be
+  exact: true accelerations 0.5-3x the estimates, decel <= the true deceleration -> no crossing; a braking
+  estimate above the true deceleration -> crossings."""
+  n = 20_000
+  lim, h, q0, tau = _lag_joints(34, n)
+  rng = np.random.default_rng(35)
+  k = jnp.asarray(rng.uniform(0.5, 3.0, n))
+  true = lim.replace(a_max=lim.a_max * k, a_min=lim.a_min * k)
+  avail = jnp.minimum(true.a_max, -true.a_min)
+  rng_ = np.asarray(lim.q_max - lim.q_min)
+  for policy in ("top", "bang"):
+    decel = avail * jnp.asarray(rng.uniform(0.3, 1.0, n))
+    worst, _, _ = _simulate_lag(lim, true, h, q0, tau, tau, policy, decel=decel, steps=2000)
+    assert np.all(worst <= 1e-12 * rng_), f"{policy}: crossing {worst.max()}"
+  worst, _, _ = _simulate_lag(lim, true, h, q0, tau, tau, "top", decel=3.0 * avail, steps=2000)
+  assert np.mean(worst > 1e-9 * rng_) > 0.3
+
+
+def test_lead_point_beyond_a_limit_is_commanded_back():
+  lim = qpjax.JointLimits(q_min=-np.ones(3), q_max=np.ones(3), v_max=2.0, a_max=10.0)
+  h = 0.01
+  q = jnp.array([0.99, -0.99, 0.0])
+  v = jnp.array([0.8, -0.8, 0.0])  # lead points 0.99 + 0.05 * 0.8 = 1.03 and -1.03: 30 mm beyond
+  lo, hi, info = qpjax.velocity_bounds(lim, q, v, h, lag=0.05, qd_meas=v)
+  lo, hi = np.asarray(lo), np.asarray(hi)
+  assert np.all(lo <= hi)
+  # back to the limit in one period would be -3 rad/s: -v_max, beyond the acceleration box (position wins)
+  assert hi[0] == pytest.approx(-2.0) and lo[0] == pytest.approx(-2.0)
+  assert hi[1] == pytest.approx(2.0) and lo[1] == pytest.approx(2.0)
+  assert info.hi_by[0] == Limit.POSITION and info.lo_by[1] == Limit.POSITION
+  assert bool(info.conflict[0]) and bool(info.conflict[1])
+  assert (float(lo[2]), float(hi[2])) == pytest.approx((-0.1, 0.1))  # joint 2: the acceleration box
+  # the paper's bound sees q inside the limit and lets the joint move on
+  _, hi0, _ = qpjax.velocity_bounds(lim, q, v, h)
+  assert float(hi0[0]) > 0.0
+  # a joint at rest 1 mm beyond its limit, loose acceleration box: back in one period (-0.1 rad/s)
+  lo, hi, _ = qpjax.velocity_bounds(lim.replace(a_max=jnp.full(3, 1e3), a_min=jnp.full(3, -1e3)),
+                                    jnp.array([1.001, 0.0, 0.0]), jnp.zeros(3), h, lag=0.05, qd_meas=jnp.zeros(3))
+  assert float(hi[0]) == pytest.approx(-0.1) and float(lo[0]) <= -0.1
+
+
+def test_lag_gradients_match_finite_differences():
+  """d hi / d(lag, qd_meas, a_min) and d lo / d(lag, qd_meas, a_max) (jvp and grad) vs central differences,
+  where the position bound makes the box."""
+  rng = np.random.default_rng(36)
+  n = 4000
+  A = 10 ** rng.uniform(-1, 1.7, n)
+  h = jnp.asarray(10 ** rng.uniform(-3, -1, n))
+  q_min = rng.uniform(-3, 0, n)
+  q_max = q_min + 4.0
+  tau = jnp.asarray(rng.uniform(0.2, 5.0, n)) * h
+  up = rng.uniform(size=n) < 0.5
+  v = jnp.asarray(np.where(up, 1.0, -1.0) * 10 ** rng.uniform(-1, 0.5, n))
+  dist = np.asarray(A * h * h) * 10 ** rng.uniform(0.5, 4, n) + np.asarray(tau * jnp.abs(v))
+  q = jnp.asarray(np.where(up, q_max - dist, q_min + dist))
+  lim = qpjax.JointLimits(q_min=q_min, q_max=q_max, v_max=1e6, a_max=1e6)  # loose box: position decides
+  decel = jnp.asarray(A)
+
+  def box(tau, v, dec):
+    lo, hi, _ = qpjax.velocity_bounds(lim, q, v, h, lag=tau, qd_meas=v, decel=dec)
+    return jnp.where(jnp.asarray(up), hi, lo)  # the side facing the near limit
+
+  f = jax.jit(box)
+  f0 = np.asarray(f(tau, v, decel))
+  _, _, info = qpjax.velocity_bounds(lim, q, v, h, lag=tau, qd_meas=v, decel=decel)
+  assert np.all(np.where(up, np.asarray(info.hi_by), np.asarray(info.lo_by)) == Limit.POSITION)
+  args = [tau, v, decel]
+  for i, rel in enumerate((1e-6, 1e-7, 1e-6)):
+    ones = [jnp.zeros_like(a) for a in args]
+    ones[i] = jnp.ones_like(args[i])
+    _, g = jax.jvp(f, tuple(args), tuple(ones))
+    g = np.asarray(g)
+    eps = rel * np.maximum(np.abs(np.asarray(args[i])), 1e-3)
+    pm = [list(args), list(args)]
+    pm[0][i] = args[i] + eps
+    pm[1][i] = args[i] - eps
+    fp, fm = np.asarray(f(*pm[0])), np.asarray(f(*pm[1]))
+    right, left = (fp - f0) / eps, (f0 - fm) / eps
+    fd = (fp - fm) / (2 * eps)
+    smooth = np.abs(right - left) <= 1e-4 * np.abs(fd) + 1e-9
+    assert smooth.mean() > 0.9
+    noise = 1e-13 * (1.0 + np.abs(f0)) / eps
+    assert np.all(np.abs(g - fd)[smooth] <= (1e-5 * np.abs(fd) + noise)[smooth]), i
+    if i == 0:  # a longer lag never allows more speed toward the near limit
+      assert np.all(np.where(up, g, -g)[smooth] <= 1e-12) and np.mean(np.abs(g[smooth]) > 0) > 0.9
+    # reverse mode agrees with forward mode
+    gr = jax.grad(lambda x: jnp.sum(f(*[x if j == i else a for j, a in enumerate(args)])))(args[i])
+    np.testing.assert_allclose(np.asarray(gr), g, rtol=1e-12, atol=1e-15)
+
+
+def test_invalid_lag_and_nonfinite_measured_velocity():
+  lim = qpjax.JointLimits(q_min=-np.ones(3), q_max=np.ones(3), v_max=1.0, a_max=10.0)
+  z = jnp.zeros(3)
+  for bad in (-0.01, [0.01, np.nan, 0.0], [0.0, np.inf, 0.0], [0.01, -1.0, 0.0]):
+    with pytest.raises(qpjax.QpjaxError, match="lag"):
+      qpjax.velocity_bounds(lim, z, z, 0.01, lag=bad)
+  with pytest.raises(qpjax.QpjaxError, match="lag"):
+    qpjax.qp_control(lim, z, z, jnp.ones((1, 3)), jnp.zeros(1), 0.01, lag=jnp.ones(4))
+  with pytest.raises(qpjax.QpjaxError, match="qd_meas"):
+    qpjax.velocity_bounds(lim, z, z, 0.01, lag=0.01, qd_meas=jnp.zeros(4))
+  # a non-finite measured velocity: that joint decelerates toward 0, flagged; the others are unaffected
+  qd_prev = jnp.array([0.5, 0.5, 0.5])
+  lo, hi, info = qpjax.velocity_bounds(lim, z, qd_prev, 0.01, lag=0.02, qd_meas=jnp.array([0.5, jnp.nan, 0.5]))
+  assert bool(info.nonfinite) and float(lo[1]) == float(hi[1]) == pytest.approx(0.4)
+  assert float(hi[0]) == pytest.approx(0.6)
+  _, _, info = qpjax.velocity_bounds(lim, z, qd_prev, 0.01, lag=0.02, qd_meas=qd_prev)
+  assert not bool(info.nonfinite)
+  # traced lag under jit / vmap
+  f = jax.jit(lambda t: qpjax.velocity_bounds(lim, jnp.full(3, 0.9), qd_prev, 0.01, lag=t, qd_meas=qd_prev)[1])
+  hs = jax.vmap(f)(jnp.array([0.0, 0.02, 0.05]))
+  assert hs.shape == (3, 3) and np.all(np.diff(np.asarray(hs)[:, 0]) <= 0)
+
+
+@pytest.mark.parametrize("policy", ["top", "bang"])
+def test_drift_keeps_a_disturbed_servo_inside(policy):
+  """A constant velocity disturbance delta the servo does not reject (it tracks u + delta), |delta| up to
+  0.3 v_max: with drift = delta no crossing, also with the lag over-estimated; ignoring it (drift=None)
+  crosses."""
+  n = 10_000
+  lim1, h1, q01, tau1 = _lag_joints(37, n)
+  rng = np.random.default_rng(38)
+  delta1 = jnp.asarray(rng.uniform(-0.3, 0.3, n)) * lim1.v_max
+  lim = jax.tree.map(_stack3, lim1)
+  h, q0, tau, delta = _stack3(h1), _stack3(q01), _stack3(tau1), _stack3(delta1)
+  drift = jnp.concatenate([delta1, delta1, jnp.zeros(n)])
+  lag = jnp.concatenate([tau1, tau1 * jnp.asarray(rng.uniform(1, 3, n)), tau1])
+  worst, near_lo, near_hi = _simulate_lag(lim, lim, h, q0, tau, lag, policy, steps=2000, disturbance=delta,
+                                          drift=drift)
+  crossed = worst > 1e-12 * np.asarray(_stack3(lim1.q_max - lim1.q_min))
+  assert crossed[:n].sum() == 0, f"drift = delta: {crossed[:n].sum()} crossings"
+  assert crossed[n:2 * n].sum() == 0, f"lag > tau: {crossed[n:2 * n].sum()} crossings"
+  assert crossed[2 * n:].mean() > 0.2, f"ignoring the disturbance should cross: {crossed[2 * n:].mean()}"
+  if policy == "top":
+    assert np.median(near_hi[:n]) > 0.95
