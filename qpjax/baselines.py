@@ -176,18 +176,35 @@ def inverse_jacobian(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, rcond=
 # --------------------------------------------------------------- 2. weighted least norm
 
 
+def _positions(q_min, q_max, q):
+  """(q_min, q_max, q) as arrays of q's dtype."""
+  q = jnp.asarray(q)
+  return jnp.asarray(q_min, q.dtype), jnp.asarray(q_max, q.dtype), q
+
+
+def _wln_gradient(q_min, q_max, q) -> jax.Array:
+  """`wln_gradient` on plain (n,) position-limit arrays."""
+  q_min, q_max, q = _positions(q_min, q_max, q)
+  rng = q_max - q_min
+  return rng**2 * (2 * q - q_max - q_min) / (4 * (q_max - q)**2 * (q - q_min)**2)
+
+
+def _wln_weights(q_min, q_max, q, qd_prev) -> jax.Array:
+  """`wln_weights` on plain (n,) position-limit arrays."""
+  dH = _wln_gradient(q_min, q_max, q)
+  toward = jnp.sign(jnp.asarray(qd_prev, dH.dtype)) == jnp.sign(dH)
+  return jnp.where(toward, 1.0 + jnp.abs(dH), jnp.ones_like(dH))
+
+
 def wln_gradient(limits: JointLimits, q) -> jax.Array:
   r"""∂H/∂q of Chan & Dubey's joint-limit index (SPEC §6.2), shape (n,).
 
   :math:`H(q) = \sum_i \frac{(q_{max}-q_{min})^2}{4 (q_{max}-q)(q-q_{min})}`,
   :math:`\partial H/\partial q_i = \frac{(q_{max}-q_{min})^2 (2q_i - q_{max} - q_{min})}
   {4 (q_{max}-q_i)^2 (q_i-q_{min})^2}`. Zero at mid-range, ±inf exactly at a limit.
+  Uses ``limits.q_min`` and ``limits.q_max`` only.
   """
-  q = jnp.asarray(q)
-  q_min = jnp.asarray(limits.q_min, q.dtype)
-  q_max = jnp.asarray(limits.q_max, q.dtype)
-  rng = q_max - q_min
-  return rng**2 * (2 * q - q_max - q_min) / (4 * (q_max - q)**2 * (q - q_min)**2)
+  return _wln_gradient(limits.q_min, limits.q_max, q)
 
 
 def wln_weights(limits: JointLimits, q, qd_prev) -> jax.Array:
@@ -200,9 +217,7 @@ def wln_weights(limits: JointLimits, q, qd_prev) -> jax.Array:
   kinematic update ``q += h qd_prev`` this is the same sign test to first order.)
   Exactly at a limit and moving on, w_i = +inf (the joint is frozen).
   """
-  dH = wln_gradient(limits, q)
-  toward = jnp.sign(jnp.asarray(qd_prev, dH.dtype)) == jnp.sign(dH)
-  return jnp.where(toward, 1.0 + jnp.abs(dH), jnp.ones_like(dH))
+  return _wln_weights(limits.q_min, limits.q_max, q, qd_prev)
 
 
 def weighted_least_norm(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, rcond=None,
@@ -220,7 +235,7 @@ def weighted_least_norm(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, rco
     rcond, damping: of `pinv` (defaults None and 0, see `inverse_jacobian`).
   """
   p = _prepare(limits, q, qd_prev, A, b, h, J)
-  w = wln_weights(_limits_view(p), p.q, p.qd_prev)
+  w = _wln_weights(p.q_min, p.q_max, p.q, p.qd_prev)
   d = 1.0 / jnp.sqrt(w)  # 0 where w = inf
   ADp, rank = pinv(p.A * d[None, :], rcond=rcond, damping=damping)
   return _finish(p, d * (ADp @ p.b), rank, w > 1)
@@ -234,11 +249,15 @@ def joint_limit_cost_gradient(limits: JointLimits, q, *, rho=0.1) -> jax.Array:
 
   :math:`\Delta q_i = q_{max,i} - q_{min,i}`; thresholds
   :math:`q_{min} + \rho\Delta q` and :math:`q_{max} - \rho\Delta q`; δ_i is the signed
-  distance past the threshold (0 in between). Returns :math:`\delta_i/\Delta q_i`.
+  distance past the threshold (0 in between). Returns :math:`\delta_i/\Delta q_i`, shape (n,).
+  Uses ``limits.q_min`` and ``limits.q_max`` only.
   """
-  q = jnp.asarray(q)
-  q_min = jnp.asarray(limits.q_min, q.dtype)
-  q_max = jnp.asarray(limits.q_max, q.dtype)
+  return _joint_limit_cost_gradient(limits.q_min, limits.q_max, q, rho=rho)
+
+
+def _joint_limit_cost_gradient(q_min, q_max, q, *, rho=0.1) -> jax.Array:
+  """`joint_limit_cost_gradient` on plain (n,) position-limit arrays."""
+  q_min, q_max, q = _positions(q_min, q_max, q)
   rng = q_max - q_min
   lo = q_min + rho * rng
   hi = q_max - rho * rng
@@ -299,10 +318,9 @@ def gradient_projection(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, kap
     rcond, damping: of `pinv` (defaults None and 0).
   """
   p = _prepare(limits, q, qd_prev, A, b, h, J)
-  lim = _limits_view(p)
   Ap, rank = pinv(p.A, rcond=rcond, damping=damping)
   n = p.q.shape[0]
-  g_jl = joint_limit_cost_gradient(lim, p.q, rho=rho)
+  g_jl = _joint_limit_cost_gradient(p.q_min, p.q_max, p.q, rho=rho)
   grad = g_jl
   Jr = p.J if p.J is not None else (p.A if p.A.shape[0] == 6 else None)
   if Jr is not None:
@@ -312,21 +330,20 @@ def gradient_projection(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, kap
   return _finish(p, qd, rank, g_jl != 0)
 
 
-def _limits_view(p: _Prepared) -> JointLimits:
-  lim = JointLimits.__new__(JointLimits)  # a field container only: no validation inside jit
-  object.__setattr__(lim, "q_min", p.q_min)
-  object.__setattr__(lim, "q_max", p.q_max)
-  return lim
-
-
 # ------------------------------------------------------------------- 4. iterative GPM
 
 
 def normalized_joints(limits: JointLimits, q) -> jax.Array:
-  r""":math:`\tilde q = 2 (q - q_{mid}) / (q_{max} - q_{min})`, in [-1, 1] inside the limits."""
-  q = jnp.asarray(q)
-  q_min = jnp.asarray(limits.q_min, q.dtype)
-  q_max = jnp.asarray(limits.q_max, q.dtype)
+  r""":math:`\tilde q = 2 (q - q_{mid}) / (q_{max} - q_{min})`, shape of q, in [-1, 1] inside the limits.
+
+  Uses ``limits.q_min`` and ``limits.q_max`` only.
+  """
+  return _normalized_joints(limits.q_min, limits.q_max, q)
+
+
+def _normalized_joints(q_min, q_max, q) -> jax.Array:
+  """`normalized_joints` on plain (n,) position-limit arrays."""
+  q_min, q_max, q = _positions(q_min, q_max, q)
   return 2 * (q - 0.5 * (q_min + q_max)) / (q_max - q_min)
 
 
@@ -366,7 +383,7 @@ def iterative_gpm(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, critical=
   """
   passes = int(passes)
   p = _prepare(limits, q, qd_prev, A, b, h, J)
-  qt = normalized_joints(_limits_view(p), p.q)
+  qt = _normalized_joints(p.q_min, p.q_max, p.q)
   inside = jnp.abs(qt) > critical
   n = p.q.shape[0]
   Ap, rank = pinv(p.A, rcond=rcond, damping=damping)
