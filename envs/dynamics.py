@@ -75,15 +75,31 @@ def mass_matrix(robot: Robot, q: jax.Array, model: mjx.Model | None = None) -> j
   return mjx.full_m(m, d)
 
 
-def servo_time_constants(robot: Robot, q: jax.Array, payload=0.0, payload_offset: float = 0.0) -> jax.Array:
-  r"""(n,) time constants :math:`\tau_j = M_{jj}(q, \text{payload}) / k_j` [s] of the velocity servos.
+def servo_lag_matrix(robot: Robot, q: jax.Array, payload=0.0, payload_offset: float = 0.0) -> jax.Array:
+  r"""The lag matrix :math:`T = K^{-1} (M(q, \text{payload}) + \Delta t\, B)` (n, n) [s] of the velocity servos.
 
-  The first-order model of joint j with the other joints held: :math:`M_{jj}\ddot q_j = k_j (u_j - \dot q_j)`
-  (`servo_gains`). Jittable and differentiable in q and the payload mass.
+  For :math:`M \ddot q = K (u - \dot q) + f` the lead point :math:`p = q + T \dot q` obeys
+  :math:`\dot p = u + K^{-1} f` (`docs/lag_bounds.md`, section 6). :math:`\Delta t\, B` (B = diag of the
+  joint damping, :math:`\Delta t` = the MJCF's physics timestep) is the lag MuJoCo's Euler integrator adds by
+  integrating the damping implicitly: the discrete servo is
+  :math:`(M + \Delta t B)(\dot q_{k+1} - \dot q_k)/\Delta t = K (u - \dot q_k)`. The dynamic plant's substep
+  h / n_substeps must not exceed that timestep, so this is an upper bound (conservative) for it.
+  Jittable and differentiable in q and the payload mass.
   """
-  k = jnp.asarray(servo_gains(robot))
+  k = servo_gains(robot)
+  b = np.asarray(robot.mj_model.dof_damping, float) * robot.timestep
   M = mass_matrix(robot, q, with_payload(robot, payload, payload_offset))
-  return jnp.diagonal(M) / k.astype(M.dtype)
+  return (M + jnp.diag(jnp.asarray(b, M.dtype))) / jnp.asarray(k, M.dtype)[:, None]
+
+
+def servo_time_constants(robot: Robot, q: jax.Array, payload=0.0, payload_offset: float = 0.0) -> jax.Array:
+  r"""(n,) time constants :math:`\tau_j = T_{jj} = (M_{jj}(q, \text{payload}) + \Delta t\, b_j) / k_j` [s].
+
+  The first-order model of joint j with the other joints held, :math:`M_{jj}\ddot q_j = k_j (u_j - \dot q_j)`
+  (`servo_gains`), discretised as the dynamic plant does (see `servo_lag_matrix`). Jittable and
+  differentiable in q and the payload mass.
+  """
+  return jnp.diagonal(servo_lag_matrix(robot, q, payload, payload_offset))
 
 
 def identify_lag(robot: Robot, q: jax.Array, payload=0.0, *, step: float = 0.01, duration: float = 0.3,
@@ -98,8 +114,9 @@ def identify_lag(robot: Robot, q: jax.Array, payload=0.0, *, step: float = 0.01,
   .. math::  \hat\tau_j = \int_0^T (1 - \dot q_j(t) / u)\, dt
 
   (a left Riemann sum over the physics steps, exact for the discretised first-order servo once T >> tau;
-  the coupling with the other servoed joints shows up as the difference to `servo_time_constants`). Keep
-  ``step`` small enough that the servo does not saturate its torque.
+  the coupling with the other servoed joints shows up as the difference to `servo_time_constants`, which
+  models the discretisation at the MJCF's timestep). Keep ``step`` small enough that the servo does not
+  saturate its torque.
   """
   m = with_payload(robot, payload, payload_offset)
   dt = robot.timestep if dt is None else float(dt)
@@ -123,34 +140,37 @@ def identify_lag(robot: Robot, q: jax.Array, payload=0.0, *, step: float = 0.01,
   return jax.vmap(one)(jnp.arange(n))
 
 
-def servo_lag_model(robot: Robot, *, scale: float = 1.0, drift: bool = True, payload_offset: float = 0.0):
+def servo_lag_model(robot: Robot, *, coupled: bool = True, drift: bool = True, scale: float = 1.0,
+                    payload_offset: float = 0.0):
   r"""A runner `servo_model` (`envs.runner.run_episode`): the lag-aware bound's inputs at every step.
 
   Returns ``servo_model(plant_state, plant_params) -> dict(lag=..., qd_meas=..., drift=...)`` for the dynamic
-  plant (`envs.plants.dynamic_plant`):
+  plant (`envs.plants.dynamic_plant`), evaluated at the plant's current configuration with the episode's
+  payload:
 
-  * ``lag`` = ``scale`` x `servo_time_constants` at the plant's current configuration with the episode's
-    payload (``scale`` >= 1 over-estimates the lag: conservative, `docs/lag_bounds.md`);
+  * ``lag``: with ``coupled`` the lag matrix :math:`T = K^{-1} M(q)` (`servo_lag_matrix`): for the
+    coupled servos :math:`M \ddot q = K (u - \dot q) + f` the lead point :math:`p = q + T \dot q` obeys
+    :math:`\dot p = u + K^{-1} f` exactly, with no coupling term (`docs/lag_bounds.md`); without, the
+    per-joint time constants :math:`\tau_j = T_{jj}` (`servo_time_constants`), whose neglected
+    off-diagonal terms act as a disturbance. ``scale`` multiplies it (>= 1 over-estimates the lag);
   * ``qd_meas`` = the measured joint velocity (the plant's velocity at the start of the period);
-  * ``drift`` (with ``drift=True``) = the velocity disturbance the servo does not reject, observed from the
-    measurements of the last physics step: with :math:`M_{jj} \ddot q_j + D_j = k_j (u_j - \dot q_j)`
-    (:math:`D_j` the coupling, Coriolis and uncompensated torques),
-    :math:`\delta_j = -D_j / k_j = \tau_j \ddot q_j + \dot q_j - u_j` with the measured acceleration
-    and the command of the last period (a one-period-old estimate; the measured quantities a real arm
-    provides, no model of D).
+  * ``drift`` (with ``drift=True``) = the velocity disturbance the servos do not reject, observed from the
+    measurements of the last physics step, :math:`\delta = \dot p - u = T \ddot q_m + \dot q_m - u` (for
+    the coupled lag :math:`K^{-1} f`: Coriolis and uncompensated torques over the gains; a one-period-old
+    estimate from the quantities a real arm measures; no model of f).
   """
   from qpjax.errors import QpjaxError
   if not (np.isfinite(scale) and scale >= 0):
     raise QpjaxError(f"servo_lag_model: scale must be >= 0, got {scale!r}")
-  k = jnp.asarray(servo_gains(robot))
+  servo_gains(robot)  # checks the actuators at construction
 
   def servo_model(state, params):
-    M = mass_matrix(robot, state.q, with_payload(robot, params.payload, payload_offset))
-    tau = jnp.diagonal(M) / k.astype(M.dtype)
-    out = dict(lag=scale * tau, qd_meas=state.qd)
+    T = scale * servo_lag_matrix(robot, state.q, params.payload, payload_offset)
+    tau = T if coupled else jnp.diagonal(T)
+    out = dict(lag=tau, qd_meas=state.qd)
     if drift:
       d = state.data
-      out["drift"] = tau * d.qacc + d.qvel - d.ctrl
+      out["drift"] = (tau @ d.qacc if coupled else tau * d.qacc) + d.qvel - d.ctrl
     return out
 
   return servo_model
@@ -209,9 +229,9 @@ LIMITS_MODELS = {
 }
 # ... and servo models (the lag-aware bound's lag and measured velocity; only for the QP controller).
 SERVO_MODELS = {
-    "lag": dict(scale=1.0, drift=True),  # lead point + disturbance observer (the complete state feedback)
-    "lagonly": dict(scale=1.0, drift=False),  # the lead point alone (ablation)
-    "lag150": dict(scale=1.5, drift=True),  # 1.5 x the lag (conservative)
+    "lag": dict(coupled=True, drift=True),  # lag matrix K^-1 M + disturbance observer: the complete feedback
+    "lagdiag": dict(coupled=False, drift=True),  # per-joint lags M_jj / k_j + disturbance observer (ablation)
+    "lagonly": dict(coupled=False, drift=False),  # the per-joint lead point alone (ablation)
 }
 
 

@@ -173,7 +173,7 @@ def lag_step(limits: JointLimits, q: jax.Array, qd: jax.Array, u: jax.Array, tau
   q1 = q + qd * t1 + 0.5 * acc * t1 * t1
   t2 = h - t1  # exponential phase
   tau_s = jnp.where(tau > 0, tau, 1.0)
-  decay = jnp.where(tau > 0, jnp.exp(-t2 / tau_s), 0.0)
+  decay = jnp.where(tau > 0, jnp.exp(-t2 / tau_s), jnp.where(t2 > 0, 0.0, 1.0))  # tau = 0: at u once t2 > 0
   e1 = u - qd1
   qd_new = u - e1 * decay
   q_new = q1 + u * t2 - e1 * tau * (1.0 - decay)

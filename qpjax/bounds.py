@@ -152,6 +152,20 @@ def _check_per_joint(name: str, x, shape, *, minimum: float | None, strict: bool
     raise QpjaxError(f"velocity_bounds: {name} must be {what} and finite{where}, got {x!r}")
 
 
+def _lead(lag, v, shape, dtype):
+  """The lead p - q of the lag-aware bound: tau * v for a per-joint lag (scalar or (n,)), T @ v for a lag
+  matrix T (n, n) (coupled servos, T = K^-1 M); shapes checked, concrete values validated."""
+  n = shape[-1] if shape else 1
+  if np.ndim(lag) == 2 and np.shape(lag) == (n, n) and len(shape) == 1:
+    if not isinstance(lag, jax.core.Tracer):
+      arr = np.asarray(lag, dtype=np.float64)
+      if not np.all(np.isfinite(arr)) or np.any(np.diagonal(arr) < 0):
+        raise QpjaxError(f"velocity_bounds: a lag matrix must be finite with a diagonal >= 0, got {lag!r}")
+    return jnp.asarray(lag, dtype) @ v
+  _check_per_joint("lag", lag, shape, minimum=0.0)
+  return jnp.asarray(lag, dtype) * v
+
+
 def velocity_bounds(limits: JointLimits, q: jax.Array, qd_prev: jax.Array, h,
                     variant: str = "paper", decel=None, lag=None, qd_meas=None, drift=None):
   r"""The box [lo, hi] on the next commanded joint velocity (SPEC section 2).
@@ -232,10 +246,13 @@ def velocity_bounds(limits: JointLimits, q: jax.Array, qd_prev: jax.Array, h,
       e.g. for tuning; concrete non-positive or non-finite values raise `QpjaxError`).
       None (default): :math:`|a_{min}|` for the upper side and :math:`a_{max}` for the
       lower side.
-    lag: optional servo time constant :math:`\tau` [s] >= 0, scalar or (n,) (traced
-      values allowed; concrete negative or non-finite values raise `QpjaxError`).
-      Giving any of ``lag``, ``qd_meas``, ``drift`` switches on the state-feedback
-      bound; a missing ``lag`` or ``drift`` is 0.
+    lag: optional servo time constant :math:`\tau` [s] >= 0, scalar or (n,), or a lag
+      matrix :math:`T` (n, n) for coupled servos (lead :math:`T \dot q_m`, e.g.
+      :math:`T = K^{-1} M(q)` for :math:`M \ddot q = K (u - \dot q) + f`, for which
+      :math:`\dot p = u + K^{-1} f` exactly). Traced values allowed; concrete negative or
+      non-finite values (a negative diagonal for a matrix) raise `QpjaxError`. Giving any
+      of ``lag``, ``qd_meas``, ``drift`` switches on the state-feedback bound; a missing
+      ``lag`` or ``drift`` is 0.
     qd_meas: optional (n,) measured joint velocity at the start of the period [rad/s];
       default ``qd_prev``. A non-finite entry makes that joint's box the fallback
       (decelerate toward 0), like a non-finite ``q``.
@@ -282,10 +299,9 @@ def velocity_bounds(limits: JointLimits, q: jax.Array, qd_prev: jax.Array, h,
     q_ok = q_ok & v_ok  # an unknown velocity is an unknown lead point: the fallback box
     v = jnp.where(v_ok, v, 0.0)
     if lag is not None:
-      _check_per_joint("lag", lag, q.shape, minimum=0.0)
-      tau = jnp.asarray(lag, dtype=jnp.result_type(limits.q_max))
-      d_hi = d_hi - tau * jnp.maximum(v, 0.0)
-      d_lo = d_lo - tau * jnp.maximum(-v, 0.0)
+      lead = _lead(lag, v, q.shape, jnp.result_type(limits.q_max))
+      d_hi = d_hi - jnp.maximum(lead, 0.0)
+      d_lo = d_lo - jnp.maximum(-lead, 0.0)
 
   if decel is None:
     dec_hi, dec_lo = -limits.a_min, limits.a_max

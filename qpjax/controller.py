@@ -72,8 +72,9 @@ def qp_control(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, weights=None
     decel: optional braking deceleration [rad/s^2] > 0 of the position bound (scalar or
       (n,), both sides), separate from the acceleration box; None: |a_min| / a_max as
       in SPEC section 2 (see `qpjax.velocity_bounds`).
-    lag: optional servo time constant [s] >= 0 (scalar or (n,)): the position bound is
-      taken at the lead point q + lag * qd_meas (see `qpjax.velocity_bounds`); pass it,
+    lag: optional servo time constant [s] >= 0 (scalar or (n,)), or a lag matrix (n, n)
+      for coupled servos: the position bound is taken at the lead point
+      q + lag * qd_meas (or q + lag @ qd_meas; see `qpjax.velocity_bounds`); pass it,
       with ``qd_meas``, on any robot whose velocity servo does not realise the command
       within the period.
     qd_meas: optional (n,) measured joint velocity at the start of the period [rad/s]

@@ -595,3 +595,43 @@ def test_drift_keeps_a_disturbed_servo_inside(policy):
   assert crossed[2 * n:].mean() > 0.2, f"ignoring the disturbance should cross: {crossed[2 * n:].mean()}"
   if policy == "top":
     assert np.median(near_hi[:n]) > 0.95
+
+
+def test_lag_matrix_lead_point_is_a_holding_plant():
+  """For coupled linear velocity servos M qdd = K (u - qd) + f (M SPD, K diagonal, u held over a period),
+  the lead point p = q + K^-1 M qd of the lag-matrix bound moves by exactly h (u + K^-1 f) per period, and
+  `velocity_bounds` uses exactly that lead: with lag = T the position bound is the paper's bound at p."""
+  rng = np.random.default_rng(39)
+  B, n = 200, 4
+  G = rng.normal(size=(B, n, n))
+  M = G @ np.swapaxes(G, 1, 2) + np.eye(n)
+  k = np.diagonal(M, axis1=1, axis2=2) / rng.uniform(0.005, 0.05, (B, n))
+  f = rng.normal(size=(B, n))
+  h = rng.uniform(0.005, 0.02, B)
+  T = M / k[:, :, None]
+  q, v, u = rng.normal(size=(B, n)), rng.normal(size=(B, n)), rng.normal(size=(B, n))
+  Minv = np.linalg.inv(M)
+  A = np.zeros((B, 2 * n, 2 * n))
+  A[:, :n, n:] = np.eye(n)
+  A[:, n:, n:] = -Minv * k[:, None, :]
+  forcing = np.einsum("bij,bj->bi", Minv, k * u + f)
+  big = np.zeros((B, 2 * n + 1, 2 * n + 1))
+  big[:, :2 * n, :2 * n] = A
+  big[:, n:2 * n, 2 * n] = forcing
+  E = np.asarray(jax.vmap(jax.scipy.linalg.expm)(jnp.asarray(big * h[:, None, None])))
+  x1 = np.einsum("bij,bj->bi", E[:, :2 * n, :2 * n], np.concatenate([q, v], 1)) + E[:, :2 * n, 2 * n]
+  p0 = q + np.einsum("bij,bj->bi", T, v)
+  p1 = x1[:, :n] + np.einsum("bij,bj->bi", T, x1[:, n:])
+  np.testing.assert_allclose(p1, p0 + h[:, None] * (u + f / k), rtol=1e-9, atol=1e-11)
+  # the bound's lead with a lag matrix: the paper's position bound at p (toward the side it moves to)
+  lim = qpjax.JointLimits(q_min=np.full(n, -50.0), q_max=np.full(n, 50.0), v_max=1e6, a_max=1e6)
+  for b in range(5):
+    lo, hi, _ = qpjax.velocity_bounds(lim, jnp.asarray(q[b]), jnp.zeros(n), h[b], lag=jnp.asarray(T[b]),
+                                      qd_meas=jnp.asarray(v[b]))
+    lead = T[b] @ v[b]
+    ref_hi = qpjax.position_speed(jnp.asarray(50.0 - q[b] - np.maximum(lead, 0)), 1e6, h[b])
+    ref_lo = -qpjax.position_speed(jnp.asarray(q[b] + 50.0 - np.maximum(-lead, 0)), 1e6, h[b])
+    np.testing.assert_allclose(np.asarray(hi), np.minimum(np.asarray(ref_hi), 1e6), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(lo), np.maximum(np.asarray(ref_lo), -1e6), rtol=1e-12)
+  with pytest.raises(qpjax.QpjaxError, match="lag matrix"):
+    qpjax.velocity_bounds(lim, jnp.zeros(n), jnp.zeros(n), 0.01, lag=-np.eye(n), qd_meas=jnp.zeros(n))

@@ -125,3 +125,120 @@ def test_dynamic_plant_gradients_vs_fd(rollout):
 def test_dynamic_plant_bad_substeps(robot):
   with pytest.raises(QpjaxError, match="n_substeps"):
     plants.dynamic_plant(robot, n_substeps=0)
+
+
+# ---------------------------------------------------------------- the lag reference plant
+def test_lag_step_matches_a_fine_integration():
+  """`lag_step` (exact, piecewise closed form) vs a fine step-by-step integration of
+  qdd = clip((u - qd)/tau, a_min, a_max) at h / 20000 (constant-acceleration steps while saturated, the exact
+  exponential step while not), including the extreme positions inside the period, over saturated /
+  unsaturated / tau = 0 / sign-changing cases."""
+  rng = np.random.default_rng(7)
+  n = 2000
+  a_max = 10 ** rng.uniform(-0.5, 1.5, n)
+  lim = JointLimits(q_min=np.full(n, -10.0), q_max=np.full(n, 10.0), v_max=100.0, a_max=a_max,
+                    a_min=-a_max * 10 ** rng.uniform(-0.3, 0.3, n))
+  h = 10 ** rng.uniform(-2.5, -1.5, n)
+  tau = np.where(rng.uniform(size=n) < 0.1, 0.0, rng.uniform(0, 5, n) * h)
+  qd = rng.normal(size=n) * a_max * h * 3
+  u = rng.normal(size=n) * a_max * h * 3
+  q = rng.normal(size=n)
+  q1, qd1, top, bottom, sat = plants.lag_step(lim, jnp.asarray(q), jnp.asarray(qd), jnp.asarray(u),
+                                              jnp.asarray(tau), jnp.asarray(h))
+  K = 20000
+  dt = h / K
+  x, v = q.copy(), qd.copy()
+  hi, lo = x.copy(), x.copy()
+  was_sat = np.zeros(n, bool)
+  amin, amax = np.asarray(lim.a_min), np.asarray(lim.a_max)
+  ts = np.where(tau > 0, tau, 1.0)
+  for _ in range(K):
+    e = u - v
+    s_hi, s_lo = e > tau * amax, e < tau * amin
+    acc = np.where(s_hi, amax, amin)
+    # saturated (or tau = 0 and not yet at u): constant acceleration, not beyond u when tau = 0
+    dv = acc * dt
+    dv = np.where(tau > 0, dv, np.clip(e, amin * dt, amax * dt))
+    x_s, v_s = x + dt * v + 0.5 * dt * dv, v + dv
+    decay = np.exp(-dt / ts)  # unsaturated: exact exponential approach to u
+    v_e = u - e * decay
+    x_e = x + u * dt - e * tau * (1 - decay)
+    sat_now = s_hi | s_lo
+    was_sat |= sat_now
+    x = np.where(sat_now | (tau == 0), x_s, x_e)
+    v = np.where(sat_now | (tau == 0), v_s, v_e)
+    hi, lo = np.maximum(hi, x), np.minimum(lo, x)
+  scale = np.abs(qd) * h + np.abs(u) * h + a_max * h * h
+  assert np.all(np.abs(np.asarray(q1) - x) <= 1e-3 * scale)
+  assert np.all(np.abs(np.asarray(qd1) - v) <= 1e-3 * (np.abs(qd) + np.abs(u) + a_max * h))
+  assert np.all(np.abs(np.asarray(top) - hi) <= 1e-3 * scale)
+  assert np.all(np.abs(np.asarray(bottom) - lo) <= 1e-3 * scale)
+  inside = (np.asarray(top) > np.maximum(q, np.asarray(q1)) + 1e-6 * scale)
+  assert inside.sum() > 50  # periods whose extreme is inside the period are in the sample
+  assert np.all(np.asarray(sat)[was_sat & (tau > 0)])
+  assert was_sat.mean() > 0.2 and (~was_sat).mean() > 0.2
+
+
+def test_lag_plant_records_crossings_inside_the_period():
+  lim = JointLimits(q_min=[-1.0], q_max=[1.0], v_max=10.0, a_max=5.0)
+  plant = plants.lag_plant(0.02)
+  params = plants.PlantParams(limits=lim, payload=jnp.array(0.0))
+  st = plant.init(jnp.array([0.99]), params, qd0=jnp.array([1.0]))
+  st, ev = plant.step(st, jnp.array([-1.0]), 0.4, params)  # turns around inside the period, past 1.0
+  assert float(st.q[0]) < 1.0 and float(ev.crossing[0]) > 0 and bool(ev.hit[0]) and bool(ev.saturated[0])
+  with pytest.raises(QpjaxError, match="tau"):
+    plants.lag_plant(-0.01)
+
+
+# ---------------------------------------------------------------- servo lags of the dynamic plant
+def test_servo_time_constants_match_the_identified_step_response(robot):
+  from envs import dynamics, ibvs
+  np.testing.assert_allclose(dynamics.servo_gains(robot), [310, 310, 85, 85, 4.5, 4.5, 4.5])
+  q = jnp.asarray(ibvs.HOME_Q)
+  ident = jax.jit(lambda q, p: dynamics.identify_lag(robot, q, p, duration=0.3))
+  for payload in (0.0, 5.0):
+    tau = np.asarray(dynamics.servo_time_constants(robot, q, payload))
+    tau_id = np.asarray(ident(q, jnp.asarray(payload)))
+    assert np.all(tau > 0.001) and np.all(tau < 0.06)
+    np.testing.assert_allclose(tau_id, tau, rtol=0.03, atol=2e-4)
+  # a payload slows the arm joints down
+  assert np.all(np.asarray(dynamics.servo_time_constants(robot, q, 5.0))[:4] >
+                np.asarray(dynamics.servo_time_constants(robot, q, 0.0))[:4])
+
+
+def test_servo_lag_model_gives_lag_matrix_measured_velocity_and_drift(robot):
+  from envs import dynamics
+  plant = plants.dynamic_plant(robot, n_substeps=NSUB)
+  params = plants.PlantParams(limits=robot.limits, payload=jnp.array(3.0))
+  q0 = jnp.array([0.1, 0.8, -0.2, 1.0, 0.3, 0.6, 0.0])
+  st = plant.init(q0, params)
+  coupled = jax.jit(dynamics.servo_lag_model(robot))
+  diag = jax.jit(dynamics.servo_lag_model(robot, coupled=False, drift=False))
+  out = coupled(st, params)
+  M = np.asarray(dynamics.mass_matrix(robot, q0, envs.robots.with_payload(robot, 3.0)))
+  k = dynamics.servo_gains(robot)
+  T = (M + np.diag(robot.mj_model.dof_damping * robot.timestep)) / k[:, None]  # implicit damping: + dt b
+  np.testing.assert_allclose(np.asarray(out["lag"]), T, rtol=1e-12, atol=1e-15)
+  np.testing.assert_allclose(np.asarray(out["drift"]), 0.0, atol=1e-12)  # at rest, no command yet
+  d = diag(st, params)
+  assert set(d) == {"lag", "qd_meas"}
+  np.testing.assert_allclose(np.asarray(d["lag"]), np.diag(T), rtol=1e-12)
+  st, _ = jax.jit(lambda s, u: plant.step(s, u, H, params))(st, jnp.array([0.2, -0.2, 0.3, 0.3, 1.0, -1.0, 1.0]))
+  out = coupled(st, params)
+  np.testing.assert_allclose(np.asarray(out["qd_meas"]), np.asarray(st.qd))
+  T = np.asarray(out["lag"])
+  ref = T @ np.asarray(st.data.qacc) + np.asarray(st.data.qvel) - np.asarray(st.data.ctrl)
+  np.testing.assert_allclose(np.asarray(out["drift"]), ref, rtol=1e-10, atol=1e-12)
+  with pytest.raises(QpjaxError, match="scale"):
+    dynamics.servo_lag_model(robot, scale=-1.0)
+
+
+def test_model_specs():
+  from envs import dynamics
+  r = envs.load_pa10()
+  lm, sm = dynamics.make_models(r, "torque+lag")
+  assert lm is not None and sm is not None
+  assert dynamics.make_models(r, None) == (None, None)
+  for bad in ("lag+lag", "torque+torque50", "nope"):
+    with pytest.raises(QpjaxError, match="model spec"):
+      dynamics.make_models(r, bad)
