@@ -174,34 +174,17 @@ def make_episode(scene: ibvs.IbvsScene, q0, *, s_star=None, q_target=None, limit
                  key=jax.random.PRNGKey(seed))
 
 
-def _stack_limits(lims) -> JointLimits:
-  """Batched JointLimits (B, n). JointLimits validates concrete fields as (n,) vectors at construction,
-  so the batched object is assembled without re-running that validation (each input was validated)."""
-  out = object.__new__(JointLimits)
-  for f in dataclasses.fields(JointLimits):
-    object.__setattr__(out, f.name, jnp.stack([getattr(l, f.name) for l in lims]))
-  return out
-
-
 def stack_episodes(episodes) -> Episode:
   """Stack a list of `Episode`s into one batched `Episode` (leading axis B)."""
   eps = list(episodes)
   if not eps:
     raise QpjaxError("stack_episodes: empty list")
-  kw = {}
-  for f in dataclasses.fields(Episode):
-    vals = [getattr(e, f.name) for e in eps]
-    kw[f.name] = _stack_limits(vals) if isinstance(vals[0], JointLimits) else jnp.stack(vals)
-  out = object.__new__(Episode)
-  for k, v in kw.items():
-    object.__setattr__(out, k, v)
-  return out
+  return jax.tree.map(lambda *x: jnp.stack(x), *eps)
 
 
 def episode_at(batch: Episode, i: int) -> Episode:
   """Episode i of a batched `Episode` (for running it alone)."""
-  leaves, tdef = jax.tree_util.tree_flatten(batch)
-  return jax.tree_util.tree_unflatten(tdef, [x[i] for x in leaves])
+  return jax.tree.map(lambda x: x[i], batch)
 
 
 def _feature_error(s, s_star):

@@ -10,10 +10,12 @@ Episodes come from `envs.sampling` (start / target configuration, focal-length e
 error, feature noise, one-step latency, true / estimated acceleration limits, payload, control period);
 episode i depends only on (--seed, i). The runner is `envs.runner.run_episode` (jit + vmap + scan).
 
-Controller names are keys of `qpjax.CONTROLLERS`, optionally with a limits model: "qp@torque" runs the QP
-controller with configuration-dependent acceleration limits (the torque-feasible box at the current state,
-`envs.dynamics.LIMITS_MODELS`: torque, torque80 / torque50 = 0.8 / 0.5 x the box, torque_cap = the box
-capped by the constant estimate) on the same episodes as "qp" with the constant estimates.
+Controller names are keys of `qpjax.CONTROLLERS`, optionally with models after '@', joined by '+': "qp@torque"
+runs the QP controller with configuration-dependent acceleration limits (the torque-feasible box at the current
+state, `envs.dynamics.LIMITS_MODELS`: torque, torque80 / torque50 = 0.8 / 0.5 x the box, torque_cap = the box
+capped by the constant estimate) on the same episodes as "qp" with the constant estimates; "qp@lag" runs the
+lag-aware bound (`envs.dynamics.SERVO_MODELS`: lag = the servos' lag matrix, the measured velocity and a
+disturbance observer; lagdiag, lagonly = ablations; docs/lag_bounds.md); "qp@torque+lag" both.
 
 Chunked and resumable: the episodes are processed in chunks of --chunk; each chunk's per-episode metrics
 are written atomically (temp file + os.replace) to OUT/chunks/<controller>/chunk_00012.npz. A restarted
@@ -327,6 +329,23 @@ def episode_table(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 VIOL_TOL = 1e-9  # violations below this [rad/s, rad/s^2] are rounding
 
 
+def crossing_breakdown(data: dict[str, np.ndarray]) -> dict:
+  """Where the crossings happen (per joint; at the blocked joint or elsewhere; with torque saturation)."""
+  wc = data["m_worst_crossing"]
+  crossed = wc > VIOL_TOL
+  out = dict(episodes_by_joint=crossed.sum(0).tolist(), worst_by_joint_rad=wc.max(0).tolist())
+  if "f_block" in data:
+    at_block = np.zeros_like(crossed)
+    blk = data["f_block"]
+    rows = np.nonzero(blk >= 0)[0]
+    at_block[rows, blk[rows]] = True
+    out.update(at_blocked_joint=int((crossed & at_block).sum()), at_other_joints=int((crossed & ~at_block).sum()))
+  if "m_saturation" in data:
+    out["crossed_joints_saturated"] = int((crossed & (data["m_saturation"] > 0)).sum())
+    out["saturated_episodes"] = int((data["m_saturation"] > 0).any(-1).sum())
+  return out
+
+
 def summarize(cols: dict[str, np.ndarray]) -> dict:
   n = int(cols["success"].size)
   k = int(cols["success"].sum())
@@ -424,12 +443,13 @@ def write_report(out: str, controllers=None, n_episodes: int | None = None) -> d
   cdir = os.path.join(out, "chunks")
   if controllers is None:
     controllers = sorted(os.listdir(cdir)) if os.path.isdir(cdir) else []
-  tables = {}
+  tables, breakdown = {}, {}
   for n in controllers:
     data = load_chunks(out, n)
     if data:
       tables[n] = episode_table(data)
-  summary = {n: summarize(t) for n, t in tables.items()}
+      breakdown[n] = crossing_breakdown(data)
+  summary = {n: {**summarize(t), "crossings": breakdown[n]} for n, t in tables.items()}
   _atomic_write_text(os.path.join(out, "summary.json"), json.dumps(summary, indent=1))
   # every episode, long format (controller column)
   header = ["controller"] + list(next(iter(tables.values())).keys()) if tables else ["controller"]
@@ -471,6 +491,16 @@ def write_report(out: str, controllers=None, n_episodes: int | None = None) -> d
               f"{s['out_of_image_episodes']} | {s['blocked_episodes']} ({_fmt(s['blocked_success'])}) | "
               f"{_fmt(s['median_track_error'])} / {_fmt(s['p99_track_error'])} | "
               f"{'-' if eps is None else f'{eps:.0f}'} |")
+  crossing_rows = [(n, b) for n, b in breakdown.items() if sum(b["episodes_by_joint"])]
+  if crossing_rows:
+    md += ["", "Where the crossings are (joint-episodes; a crossing counts at every joint that crossed):", "",
+           "| controller | crossing episodes by joint | worst by joint [mrad] | at the blocked joint / other joints | "
+           "crossed joints torque-saturated |", "|---|---|---|---|---|"]
+    for n, b in crossing_rows:
+      md.append(f"| {n} | {' / '.join(str(x) for x in b['episodes_by_joint'])} | "
+                f"{' / '.join(f'{1e3 * x:.3g}' for x in b['worst_by_joint_rad'])} | "
+                f"{b.get('at_blocked_joint', '-')} / {b.get('at_other_joints', '-')} | "
+                f"{b.get('crossed_joints_saturated', '-')} |")
   if n_episodes is not None and any(s["episodes"] != n_episodes for s in summary.values()):
     md += ["", f"Incomplete: some controllers have fewer than {n_episodes} episodes."]
   if timing.get("_devices"):
@@ -481,8 +511,9 @@ def write_report(out: str, controllers=None, n_episodes: int | None = None) -> d
          "plant: stopped there); crossings: how far past it the command would have gone (kinematic) or went "
          "(dynamic). Blocked: episodes with a blocking position limit on the way to the target (success is "
          "then often impossible). Track error: max over steps and joints of |realised - commanded velocity| "
-         "at the end of a period. 'ctrl@model': the controller with a configuration-dependent acceleration "
-         "limits model (envs.dynamics.LIMITS_MODELS)."]
+         "at the end of a period. 'ctrl@model': the controller with models joined by '+': configuration-"
+         "dependent acceleration limits (envs.dynamics.LIMITS_MODELS: torque, ...) and the lag-aware bound's "
+         "servo model (envs.dynamics.SERVO_MODELS: lag, lagdiag, lagonly; docs/lag_bounds.md)."]
   _atomic_write_text(os.path.join(out, "report.md"), "\n".join(md) + "\n")
   return summary
 
