@@ -152,18 +152,25 @@ def _check_per_joint(name: str, x, shape, *, minimum: float | None, strict: bool
     raise QpjaxError(f"velocity_bounds: {name} must be {what} and finite{where}, got {x!r}")
 
 
-def _lead(lag, v, shape, dtype):
-  """The lead p - q of the lag-aware bound: tau * v for a per-joint lag (scalar or (n,)), T @ v for a lag
-  matrix T (n, n) (coupled servos, T = K^-1 M); shapes checked, concrete values validated."""
+def _leads(lag, v, shape, dtype):
+  """(lead toward q_max, lead toward q_min) of the lag-aware bound, before the one-sided clipping.
+
+  A per-joint lag tau (scalar or (n,)): both tau * v. A lag matrix T (n, n) (coupled servos, T = K^-1 M):
+  per side the more conservative of the coupled lead (T v)_j and the joint's own lead T_jj v_j, so that the
+  bound holds both for the coupled model and for a joint whose neighbours do not move as modelled.
+  Shapes checked, concrete values validated."""
   n = shape[-1] if shape else 1
   if np.ndim(lag) == 2 and np.shape(lag) == (n, n) and len(shape) == 1:
     if not isinstance(lag, jax.core.Tracer):
       arr = np.asarray(lag, dtype=np.float64)
       if not np.all(np.isfinite(arr)) or np.any(np.diagonal(arr) < 0):
         raise QpjaxError(f"velocity_bounds: a lag matrix must be finite with a diagonal >= 0, got {lag!r}")
-    return jnp.asarray(lag, dtype) @ v
+    T = jnp.asarray(lag, dtype)
+    coupled, own = T @ v, jnp.diagonal(T) * v
+    return jnp.maximum(coupled, own), jnp.minimum(coupled, own)
   _check_per_joint("lag", lag, shape, minimum=0.0)
-  return jnp.asarray(lag, dtype) * v
+  lead = jnp.asarray(lag, dtype) * v
+  return lead, lead
 
 
 def velocity_bounds(limits: JointLimits, q: jax.Array, qd_prev: jax.Array, h,
@@ -247,9 +254,11 @@ def velocity_bounds(limits: JointLimits, q: jax.Array, qd_prev: jax.Array, h,
       None (default): :math:`|a_{min}|` for the upper side and :math:`a_{max}` for the
       lower side.
     lag: optional servo time constant :math:`\tau` [s] >= 0, scalar or (n,), or a lag
-      matrix :math:`T` (n, n) for coupled servos (lead :math:`T \dot q_m`, e.g.
-      :math:`T = K^{-1} M(q)` for :math:`M \ddot q = K (u - \dot q) + f`, for which
-      :math:`\dot p = u + K^{-1} f` exactly). Traced values allowed; concrete negative or
+      matrix :math:`T` (n, n) for coupled servos (e.g. :math:`T = K^{-1} M(q)` for
+      :math:`M \ddot q = K (u - \dot q) + f`, for which :math:`p = q + T \dot q` obeys
+      :math:`\dot p = u + K^{-1} f` exactly; per side the bound uses the more conservative
+      of the coupled lead :math:`(T \dot q_m)_j` and the joint's own lead
+      :math:`T_{jj} \dot q_{m,j}`). Traced values allowed; concrete negative or
       non-finite values (a negative diagonal for a matrix) raise `QpjaxError`. Giving any
       of ``lag``, ``qd_meas``, ``drift`` switches on the state-feedback bound; a missing
       ``lag`` or ``drift`` is 0.
@@ -299,9 +308,9 @@ def velocity_bounds(limits: JointLimits, q: jax.Array, qd_prev: jax.Array, h,
     q_ok = q_ok & v_ok  # an unknown velocity is an unknown lead point: the fallback box
     v = jnp.where(v_ok, v, 0.0)
     if lag is not None:
-      lead = _lead(lag, v, q.shape, jnp.result_type(limits.q_max))
-      d_hi = d_hi - jnp.maximum(lead, 0.0)
-      d_lo = d_lo - jnp.maximum(-lead, 0.0)
+      lead_hi, lead_lo = _leads(lag, v, q.shape, jnp.result_type(limits.q_max))
+      d_hi = d_hi - jnp.maximum(lead_hi, 0.0)
+      d_lo = d_lo - jnp.maximum(-lead_lo, 0.0)
 
   if decel is None:
     dec_hi, dec_lo = -limits.a_min, limits.a_max

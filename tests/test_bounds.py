@@ -599,8 +599,8 @@ def test_drift_keeps_a_disturbed_servo_inside(policy):
 
 def test_lag_matrix_lead_point_is_a_holding_plant():
   """For coupled linear velocity servos M qdd = K (u - qd) + f (M SPD, K diagonal, u held over a period),
-  the lead point p = q + K^-1 M qd of the lag-matrix bound moves by exactly h (u + K^-1 f) per period, and
-  `velocity_bounds` uses exactly that lead: with lag = T the position bound is the paper's bound at p."""
+  the lead point p = q + K^-1 M qd of the lag-matrix bound moves by exactly h (u + K^-1 f) per period; and
+  what `velocity_bounds` does with a lag matrix."""
   rng = np.random.default_rng(39)
   B, n = 200, 4
   G = rng.normal(size=(B, n, n))
@@ -623,14 +623,16 @@ def test_lag_matrix_lead_point_is_a_holding_plant():
   p0 = q + np.einsum("bij,bj->bi", T, v)
   p1 = x1[:, :n] + np.einsum("bij,bj->bi", T, x1[:, n:])
   np.testing.assert_allclose(p1, p0 + h[:, None] * (u + f / k), rtol=1e-9, atol=1e-11)
-  # the bound's lead with a lag matrix: the paper's position bound at p (toward the side it moves to)
+  # the bound with a lag matrix: the paper's position bound at the more conservative of the coupled lead
+  # point p and the joint's own lead point q_j + T_jj qd_j, toward the side it moves to
   lim = qpjax.JointLimits(q_min=np.full(n, -50.0), q_max=np.full(n, 50.0), v_max=1e6, a_max=1e6)
   for b in range(5):
     lo, hi, _ = qpjax.velocity_bounds(lim, jnp.asarray(q[b]), jnp.zeros(n), h[b], lag=jnp.asarray(T[b]),
                                       qd_meas=jnp.asarray(v[b]))
-    lead = T[b] @ v[b]
-    ref_hi = qpjax.position_speed(jnp.asarray(50.0 - q[b] - np.maximum(lead, 0)), 1e6, h[b])
-    ref_lo = -qpjax.position_speed(jnp.asarray(q[b] + 50.0 - np.maximum(-lead, 0)), 1e6, h[b])
+    coupled, own = T[b] @ v[b], np.diag(T[b]) * v[b]
+    up, dn = np.maximum(coupled, own), np.minimum(coupled, own)
+    ref_hi = qpjax.position_speed(jnp.asarray(50.0 - q[b] - np.maximum(up, 0)), 1e6, h[b])
+    ref_lo = -qpjax.position_speed(jnp.asarray(q[b] + 50.0 - np.maximum(-dn, 0)), 1e6, h[b])
     np.testing.assert_allclose(np.asarray(hi), np.minimum(np.asarray(ref_hi), 1e6), rtol=1e-12)
     np.testing.assert_allclose(np.asarray(lo), np.maximum(np.asarray(ref_lo), -1e6), rtol=1e-12)
   with pytest.raises(qpjax.QpjaxError, match="lag matrix"):
