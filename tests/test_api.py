@@ -39,8 +39,11 @@ def test_readme_examples_run():
   for code in blocks:
     exec(compile(code, "README.md", "exec"), ns)  # noqa: S102 -- our own README
   assert np.all(np.isfinite(np.asarray(ns["qd"]))) and not np.any(np.asarray(ns["flag"]))
-  for name in ("qd1", "qd2"):
+  for name in ("qd1", "qd2", "qd3"):
     assert np.all(np.isfinite(np.asarray(ns[name])))
+  info3 = ns["info3"]  # the lag-aware box contains the command
+  assert np.all(np.asarray(ns["qd3"]) >= np.asarray(info3.lo) - 1e-12)
+  assert np.all(np.asarray(ns["qd3"]) <= np.asarray(info3.hi) + 1e-12)
   lim = ns["tight"]
   assert np.all(np.asarray(lim.a_max) <= np.asarray(ns["limits"].a_max))
   assert np.all(np.abs(np.asarray(ns["qd1"])) <= 0.01 * np.asarray(lim.a_max) + 1e-12)  # from rest
