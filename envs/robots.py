@@ -8,7 +8,7 @@ static indices of the flange site and the eye camera. Everything downstream is p
 (world frame; rows: linear velocity of the flange point, then angular velocity) and the camera pose in
 the computer-vision convention used by `qpjax.servo` (x right, y down, z = optical axis).
 
-PA10-7C (geometry A, /work/shared/docs/pa10.md sections 3-5 and 9):
+PA10-7C (geometry A, docs/pa10.md sections 3-5 and 9):
   * positions: the MJCF `range` attributes (not enforced by the simulator; limited="false"):
     S1 +-177, S2 +-91, S3 +-174, E1 +-137, E2 +-255, W1 +-165, W2 +-255 deg;
   * velocities [rad/s]: 1, 1, 2, 2, 2 pi, 2 pi, 2 pi (section 4);

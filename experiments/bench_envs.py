@@ -1,7 +1,7 @@
 """Environment throughput: env-steps/s of the batched IBVS runner with the QP controller vs bare MJX.
 
-    /work/venv/bin/python -m experiments.bench_envs                         # CPU-sized defaults
-    /work/venv/bin/python -m experiments.bench_envs --sizes 1024,4096,16384,65536 --steps 100   # a GPU
+    python -m experiments.bench_envs                         # CPU-sized defaults
+    python -m experiments.bench_envs --sizes 1024,4096,16384,65536 --steps 100   # a GPU
 
 For every batch size B of --sizes, side by side in one run (same robot, same dtype, same device):
 

@@ -1,7 +1,7 @@
 """Reproduce the four experiments of Ellekilde et al. 2007 (SPEC section 8) with all five controllers.
 
-    /work/venv/bin/python -m experiments.paper                       # all four, CPU-sized defaults
-    /work/venv/bin/python -m experiments.paper --only 8.1,8.3 --steps 0.25 --out /tmp/p
+    python -m experiments.paper                       # all four, CPU-sized defaults
+    python -m experiments.paper --only 8.1,8.3 --steps 0.25 --out results/p
 
 Experiments (scenes: experiments/paper_scenes.py):
   8.1 joint limits      IBVS cube task driving E1 (joint 4) toward its upper limit; plant: real position

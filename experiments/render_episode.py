@@ -1,7 +1,7 @@
 """One IBVS episode closed through rendered images, written as a video (envs.render).
 
-    /work/venv/bin/python -m experiments.render_episode                     # PA10, 100 steps, 320 x 240
-    /work/venv/bin/python -m experiments.render_episode --robot panda --steps 200 --scale 1 \
+    python -m experiments.render_episode                     # PA10, 100 steps, 320 x 240
+    python -m experiments.render_episode --robot panda --steps 200 --scale 1 \
         --out results/render/panda.mp4
 
 Each frame is the eye camera's image (mujoco.Renderer, headless EGL/OSMesa); the coloured corner markers are

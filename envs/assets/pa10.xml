@@ -1,5 +1,5 @@
 <!--
-  Mitsubishi PA10-7C, geometry A (docs: /work/shared/docs/pa10.md section 9).
+  Mitsubishi PA10-7C, geometry A (data sheet: docs/pa10.md section 9).
 
   Conventions
   * Zero pose: arm straight up; base frame z up at the mounting surface; flange at z = 1.345 m.
