@@ -37,7 +37,7 @@ import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from envs import ibvs  # noqa: E402
+from envs import ibvs, runner  # noqa: E402
 from envs.plants import Plant, PlantParams, kinematic_plant  # noqa: E402
 from envs.robots import ASSETS  # noqa: E402
 from qpjax.errors import QpjaxError  # noqa: E402
@@ -322,11 +322,10 @@ class RenderedEpisode(NamedTuple):
 
 @functools.partial(jax.jit, static_argnames=("controller", "plant"))
 def _control_step(scene, controller, plant, limits, params, state, qd_cmd, s_meas, s_star, h, lam):
+  """`envs.runner.control_step` on the detected features (true depths and focal length)."""
   obs = ibvs.observe(scene, state.q)
-  A, b = ibvs.task(scene, obs, s_star, s=s_meas, lam=lam)
-  qd, info = controller(limits, state.q, qd_cmd, A, b, h, J=obs.kin.jac)
-  state, _ = plant.step(state, qd, h, params)
-  return state, qd, jnp.asarray(info.fallback)
+  r = runner.control_step(scene, controller, plant, limits, params, state, qd_cmd, obs, s_meas, s_star, h, lam)
+  return r.state, r.qd, jnp.asarray(r.info.fallback)
 
 
 _observe = jax.jit(ibvs.observe)

@@ -200,11 +200,47 @@ def _segment_distance(p, a, b):
   return jnp.sqrt(jnp.sum(r * r, -1) + 1e-30)
 
 
-class _Carry(NamedTuple):
-  plant: Any
-  qd_cmd: jax.Array
-  s_prev: jax.Array
-  key: jax.Array
+LimitsModel = Callable[[JointLimits, Any, PlantParams], JointLimits]
+ServoModel = Callable[[Any, PlantParams], dict]
+
+
+class StepResult(NamedTuple):
+  """What `control_step` returns: the command qd (n,), the controller's info, the plant state after the
+  period and the plant's `PlantEvents`."""
+
+  qd: jax.Array
+  info: Any
+  state: Any
+  events: Any
+
+
+def control_step(scene: ibvs.IbvsScene, controller: Callable, plant: Plant, limits: JointLimits,
+                 params: PlantParams, state, qd_cmd, obs: ibvs.Observation, s_used, s_star, h, lam, *,
+                 depth_scale=1.0, focal_scale=1.0, limits_model: LimitsModel | None = None,
+                 servo_model: ServoModel | None = None) -> StepResult:
+  """One control period (steps 3-5 of the module docstring): task from the measured features, controller,
+  plant. Shared by `run_episode` and the rendered-image loop (`envs.render`).
+
+  Args:
+    scene, controller, plant: as `run_episode`; limits: the controller's estimate; params: the plant's.
+    state: the plant state at the start of the period; qd_cmd: the previous command (n,).
+    obs: the true `ibvs.Observation` at state.q (its depths and Jacobian); s_used: the measured features the
+      controller gets (m,) [px]; s_star: target features; h: period [s]; lam: IBVS gain [1/s].
+    depth_scale, focal_scale: the controller's depth / focal-length estimate factors.
+    limits_model, servo_model: as `run_episode`.
+  """
+  A, b = ibvs.task(scene, obs, s_star, s=s_used, Z_est=obs.Z * depth_scale, f_est=scene.f * focal_scale,
+                   lam=lam)
+  lim = limits if limits_model is None else limits_model(limits, state, params)
+  servo = {} if servo_model is None else servo_model(state, params)
+  qd, info = controller(lim, state.q, qd_cmd, A, b, h, J=obs.kin.jac, **servo)
+  new_state, events = plant.step(state, qd, h, params)
+  return StepResult(qd=qd, info=info, state=new_state, events=events)
+
+
+class _Acc(NamedTuple):
+  """Running sums / maxima of the per-episode metrics (`_acc_init`, `_acc_update`, `_acc_finalize`)."""
+
   conv_step: jax.Array
   sq_err: jax.Array
   hits: jax.Array
@@ -221,8 +257,56 @@ class _Carry(NamedTuple):
   sat: jax.Array
 
 
-LimitsModel = Callable[[JointLimits, Any, PlantParams], JointLimits]
-ServoModel = Callable[[Any, PlantParams], dict]
+def _acc_init(n: int, k: int, T: int, dtype) -> _Acc:
+  zn, i0 = jnp.zeros(n, dtype), jnp.zeros((), jnp.int32)
+  return _Acc(conv_step=jnp.asarray(T + 1, jnp.int32), sq_err=jnp.zeros((), dtype), hits=jnp.zeros(n, jnp.int32),
+              worst=zn, cross_sum=jnp.zeros((), dtype), vviol=zn, aviol=zn, dev_max=jnp.zeros(k, dtype),
+              dev_sum=jnp.zeros(k, dtype), out=i0, nonfinite=i0, fallbacks=i0, track=zn,
+              sat=jnp.zeros(n, jnp.int32))
+
+
+def _acc_update(a: _Acc, t, T: int, tol_px: float, true_limits: JointLimits, h, image, r: StepResult,
+                qd_prev, finite) -> _Acc:
+  """Fold one period into the sums: `image` = (err, dev, vis) at the period's start."""
+  err, dev, vis = image
+  tl, ev, qd = true_limits, r.events, r.qd
+  acc = (qd - qd_prev) / h
+  return _Acc(
+      conv_step=jnp.where((err < tol_px) & (a.conv_step > T), t, a.conv_step),
+      sq_err=a.sq_err + err ** 2,
+      hits=a.hits + ev.hit.astype(jnp.int32),
+      worst=jnp.maximum(a.worst, ev.crossing),
+      cross_sum=a.cross_sum + jnp.sum(ev.crossing),
+      vviol=jnp.maximum(a.vviol, jnp.abs(qd) - tl.v_max),
+      aviol=jnp.maximum(a.aviol, jnp.maximum(acc - tl.a_max, tl.a_min - acc)),
+      dev_max=jnp.maximum(a.dev_max, dev), dev_sum=a.dev_sum + dev,
+      out=a.out + (~vis).astype(jnp.int32),
+      nonfinite=a.nonfinite + (~finite).astype(jnp.int32),
+      fallbacks=a.fallbacks + jnp.asarray(r.info.fallback).astype(jnp.int32),
+      track=jnp.maximum(a.track, jnp.abs(r.state.qd - qd)),
+      sat=a.sat + ev.saturated.astype(jnp.int32))
+
+
+def _acc_finalize(a: _Acc, T: int, tol_px: float, h, image_T, finite_T) -> Metrics:
+  """The `Metrics` from the sums and the final observation's image terms."""
+  err_T, dev_T, vis_T = image_T
+  conv_step = jnp.where((err_T < tol_px) & (a.conv_step > T), T, a.conv_step)
+  return Metrics(
+      success=err_T < tol_px, converged=conv_step <= T, conv_step=conv_step,
+      conv_time=conv_step.astype(h.dtype) * h, final_err=err_T, mean_sq_err=(a.sq_err + err_T ** 2) / (T + 1),
+      limit_hits=a.hits, worst_crossing=a.worst, crossing_sum=a.cross_sum,
+      vel_violation=jnp.maximum(a.vviol, 0.0), acc_violation=jnp.maximum(a.aviol, 0.0),
+      line_dev_max=jnp.maximum(a.dev_max, dev_T), line_dev_mean=(a.dev_sum + dev_T) / (T + 1),
+      out_of_image=a.out + (~vis_T).astype(jnp.int32), nonfinite=a.nonfinite + (~finite_T).astype(jnp.int32),
+      fallbacks=a.fallbacks, track_error=a.track, saturation=a.sat)
+
+
+class _Carry(NamedTuple):
+  plant: Any
+  qd_cmd: jax.Array
+  s_prev: jax.Array
+  key: jax.Array
+  acc: _Acc
 
 
 def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: int, plant: Plant | None = None,
@@ -253,10 +337,8 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
   n = scene.robot.n
   params = PlantParams(limits=ep.true_limits, payload=ep.payload)
   h = ep.h
-  obs0 = ibvs.observe(scene, ep.q0)
-  s0 = obs0.s
+  s0 = ibvs.observe(scene, ep.q0).s
   s0_pts, star_pts = s0.reshape(k, 2), ep.s_star.reshape(k, 2)
-  tl = ep.true_limits
 
   def image_terms(obs):
     err = _feature_error(obs.s, ep.s_star)
@@ -270,40 +352,17 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
     key, sub = jax.random.split(c.key)
     s_meas = obs.s + ep.noise_std * jax.random.normal(sub, obs.s.shape, dtype=obs.s.dtype)
     s_used = jnp.where(ep.latency > 0.5, c.s_prev, s_meas)
-    A, b = ibvs.task(scene, obs, ep.s_star, s=s_used, Z_est=obs.Z * ep.depth_scale,
-                     f_est=scene.f * ep.focal_scale, lam=ep.lam)
-    lim_est = ep.limits if limits_model is None else limits_model(ep.limits, c.plant, params)
-    servo = {} if servo_model is None else servo_model(c.plant, params)
-    qd, info = controller(lim_est, q, c.qd_cmd, A, b, h, J=obs.kin.jac, **servo)
-    pstate, ev = plant.step(c.plant, qd, h, params)
+    r = control_step(scene, controller, plant, ep.limits, params, c.plant, c.qd_cmd, obs, s_used, ep.s_star, h,
+                     ep.lam, depth_scale=ep.depth_scale, focal_scale=ep.focal_scale, limits_model=limits_model,
+                     servo_model=servo_model)
+    image = image_terms(obs)
+    acc = _acc_update(c.acc, t, T, tol_px, ep.true_limits, h, image, r, c.qd_cmd,
+                      all_finite(r.qd, obs.s, r.state.q))
+    c = _Carry(plant=r.state, qd_cmd=r.qd, s_prev=s_meas, key=key, acc=acc)
+    return c, Trace(q=q, qd=r.qd, s=obs.s, err=image[0])
 
-    err, dev, vis = image_terms(obs)
-    finite = all_finite(qd, obs.s, pstate.q)
-    acc = (qd - c.qd_cmd) / h
-    c = _Carry(
-        plant=pstate, qd_cmd=qd, s_prev=s_meas, key=key,
-        conv_step=jnp.where((err < tol_px) & (c.conv_step > T), t, c.conv_step),
-        sq_err=c.sq_err + err ** 2,
-        hits=c.hits + ev.hit.astype(jnp.int32),
-        worst=jnp.maximum(c.worst, ev.crossing),
-        cross_sum=c.cross_sum + jnp.sum(ev.crossing),
-        vviol=jnp.maximum(c.vviol, jnp.abs(qd) - tl.v_max),
-        aviol=jnp.maximum(c.aviol, jnp.maximum(acc - tl.a_max, tl.a_min - acc)),
-        dev_max=jnp.maximum(c.dev_max, dev), dev_sum=c.dev_sum + dev,
-        out=c.out + (~vis).astype(jnp.int32),
-        nonfinite=c.nonfinite + (~finite).astype(jnp.int32),
-        fallbacks=c.fallbacks + jnp.asarray(info.fallback).astype(jnp.int32),
-        track=jnp.maximum(c.track, jnp.abs(pstate.qd - qd)),
-        sat=c.sat + ev.saturated.astype(jnp.int32))
-    return c, Trace(q=q, qd=qd, s=obs.s, err=err)
-
-  zn = jnp.zeros(n, dtype=s0.dtype)
-  c0 = _Carry(plant=plant.init(ep.q0, params), qd_cmd=zn, s_prev=s0, key=ep.key,
-              conv_step=jnp.asarray(T + 1, jnp.int32), sq_err=jnp.zeros((), s0.dtype),
-              hits=jnp.zeros(n, jnp.int32), worst=zn, cross_sum=jnp.zeros((), s0.dtype), vviol=zn, aviol=zn,
-              dev_max=jnp.zeros(k, s0.dtype), dev_sum=jnp.zeros(k, s0.dtype), out=jnp.zeros((), jnp.int32),
-              nonfinite=jnp.zeros((), jnp.int32), fallbacks=jnp.zeros((), jnp.int32), track=zn,
-              sat=jnp.zeros(n, jnp.int32))
+  c0 = _Carry(plant=plant.init(ep.q0, params), qd_cmd=jnp.zeros(n, dtype=s0.dtype), s_prev=s0, key=ep.key,
+              acc=_acc_init(n, k, T, s0.dtype))
   ts = jnp.arange(T, dtype=jnp.int32)
   if stride:
     def chunk(c, tt):
@@ -315,17 +374,7 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
     trace = None
 
   obs_T = ibvs.observe(scene, c.plant.q)
-  err_T, dev_T, vis_T = image_terms(obs_T)
-  conv_step = jnp.where((err_T < tol_px) & (c.conv_step > T), T, c.conv_step)
-  finite_T = all_finite(obs_T.s)
-  metrics = Metrics(
-      success=err_T < tol_px, converged=conv_step <= T, conv_step=conv_step,
-      conv_time=conv_step.astype(h.dtype) * h, final_err=err_T, mean_sq_err=(c.sq_err + err_T ** 2) / (T + 1),
-      limit_hits=c.hits, worst_crossing=c.worst, crossing_sum=c.cross_sum,
-      vel_violation=jnp.maximum(c.vviol, 0.0), acc_violation=jnp.maximum(c.aviol, 0.0),
-      line_dev_max=jnp.maximum(c.dev_max, dev_T), line_dev_mean=(c.dev_sum + dev_T) / (T + 1),
-      out_of_image=c.out + (~vis_T).astype(jnp.int32), nonfinite=c.nonfinite + (~finite_T).astype(jnp.int32),
-      fallbacks=c.fallbacks, track_error=c.track, saturation=c.sat)
+  metrics = _acc_finalize(c.acc, T, tol_px, h, image_terms(obs_T), all_finite(obs_T.s))
   return metrics, trace
 
 
