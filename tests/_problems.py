@@ -1,12 +1,26 @@
-"""Random box least-squares problem families and an exact enumeration reference."""
+"""Random box least-squares problem families and an exact enumeration reference.
 
-import itertools
+The reference solves the problem as posed, min 1/2||A x - b||^2 (+ 1/2 damping ||A||_F^2 ||x||^2
+when a deliberate damping is given) over a finite box, by enumerating the faces of the box
+(SPEC section 4: each variable at its lower bound, free or at its upper bound, 3^n patterns).
+"""
 
 import numpy as np
 
 N = 7
 M_PAD = 6
-FAMILIES = ("gaussian", "rank", "illcond", "wide", "narrow", "equality")
+OLD_FAMILIES = ("gaussian", "rank", "illcond", "wide", "narrow", "equality")
+# colscale: a gaussian problem in mixed units (column j of A times s_j, its box divided by s_j,
+#   s spanning 1e-4 .. 1e4): the same problem, so the same optimal objective, in other units.
+# lever: tiny lever arms: columns times s_j (1e-4 .. 1e4), boxes unchanged, b = A x_t + noise
+#   with x_t a few box widths out, so that the small columns are needed near the optimum.
+FAMILIES = OLD_FAMILIES + ("colscale", "lever")
+
+
+def _column_scales(rng, n):
+  """n scales spanning exactly 8 decades, 1e-4 .. 1e4, log-uniform in between, shuffled."""
+  s = np.concatenate([[-4.0, 4.0], rng.uniform(-4, 4, n - 2)])
+  return 10.0 ** rng.permutation(s)
 
 
 def make_problems(rng, count, family, n=N, m_pad=M_PAD):
@@ -31,39 +45,136 @@ def make_problems(rng, count, family, n=N, m_pad=M_PAD):
     if family == "equality":
       eq = rng.random(n) < 0.3
       hi_i = np.where(eq, lo_i, hi_i)
+    if family == "colscale":
+      s = _column_scales(rng, n)
+      Ai = Ai * s
+      lo_i, hi_i = lo_i / s, hi_i / s
+    elif family == "lever":
+      s = _column_scales(rng, n)
+      Ai = Ai * s
+      x_t = centre + width * rng.uniform(-3, 3, n)
+      bi = Ai @ x_t
+      bi = bi + rng.standard_normal(m) * np.abs(bi).mean() * rng.uniform(0, 0.3)
     A[i, :m] = Ai; b[i, :m] = bi; lo[i] = lo_i; hi[i] = hi_i
   return A, b, lo, hi
+
+
+def make_families(rng, per_family, families=FAMILIES):
+  """(A, b, lo, hi, family index) of `per_family` problems of each family, concatenated."""
+  parts = [make_problems(rng, per_family, fam) for fam in families]
+  A, b, lo, hi = [np.concatenate(p) for p in zip(*parts)]
+  return A, b, lo, hi, np.repeat(np.arange(len(families)), per_family)
 
 
 def scale_of(lo, hi, x):
   return np.maximum(np.abs(np.concatenate([lo, hi, x], axis=-1)).max(-1), 1e-30)
 
 
-def exact_reference(A, b, lo, hi, eps_rel=1e-6):
-  """Solve a batch of problems exactly by trying all 3^n lower/free/upper patterns.
+def objective(A, b, x, damping=0.0):
+  """1/2||A x - b||^2 + 1/2 damping ||A||_F^2 ||x||^2, batched, float64."""
+  r = np.einsum("bij,bj->bi", A, x) - b
+  d = damping * np.sum(A * A, axis=(1, 2))
+  return 0.5 * np.sum(r * r, -1) + 0.5 * d * np.sum(x * x, -1)
 
-  For each pattern the free variables solve the reduced normal equations; the
-  pattern whose point satisfies the MCP conditions (smallest natural residual) wins.
-  Vectorised over the batch: 3^7 = 2187 batched solves.
+
+def objective_error(A, b, x, f_ref, damping=0.0):
+  """(f(x) - f*) / max(f*, 1e-12 f(0)): the relative excess objective of x.
+
+  f(0) = 1/2||b||^2 is the objective scale; the floor makes a task realised exactly
+  (f* = 0) count as solved to 1e-9 when f(x) <= 1e-21 f(0), a residual of 4.5e-11 ||b||.
   """
+  f = objective(A, b, x, damping)
+  f0 = 0.5 * np.sum(b * b, -1)
+  return (f - f_ref) / np.maximum(np.maximum(f_ref, 1e-12 * f0), 1e-300)
+
+
+def duality_gap(A, b, lo, hi, x):
+  """f(x) minus the Lagrangian dual value at y = A x - b (finite boxes): an upper bound on
+  f(x) - f* for any x in the box, computed without cancellation.
+
+  Weak duality: min_{lo<=x<=hi} 1/2||Ax - b||^2 >= D(y) = -1/2||y||^2 - b^T y
+  + sum_j min(g_j lo_j, g_j hi_j), g = A^T y, for every y; at y = A x - b,
+  f(x) - D(y) = sum_j g_j x_j - min(g_j lo_j, g_j hi_j) >= 0, zero at the optimum.
+  """
+  y = np.einsum("bij,bj->bi", A, x) - b
+  g = np.einsum("bij,bi->bj", A, y)
+  return np.sum(g * x - np.minimum(g * lo, g * hi), -1)
+
+
+def exact_optimum(A, b, lo, hi, damping=0.0):
+  """The exact optimum of a batch of box least-squares problems (finite boxes).
+
+  Minimises 1/2||A x - b||^2 (+ 1/2 damping ||A||_F^2 ||x||^2, as extra rows sqrt(d) I) over
+  lo <= x <= hi. Some optimal point is basic: its free columns are linearly independent (from
+  any optimum, moving along a null direction of the free columns keeps A x, so the objective,
+  until a variable reaches its bound). So the optimum is the best of the points obtained, for
+  every set S of free variables and every assignment of the others to a bound, by least squares
+  on S with a QR factorisation of A_S (Gram-Schmidt, twice, grown one column at a time in a
+  depth-first walk over S: 2^n factorisations, each shared by its 2^(n-|S|) bound assignments).
+  A candidate counts if it is inside the box up to 1e-12 of the box scale; it is clipped to the
+  box, so each candidate's objective is an upper bound on the optimum, and the best one is the
+  optimum to rounding. Returns (x, f): (B, n) and (B,).
+  """
+  A = np.asarray(A, np.float64); b = np.asarray(b, np.float64)
+  lo = np.asarray(lo, np.float64); hi = np.asarray(hi, np.float64)
+  if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+    raise ValueError("exact_optimum needs finite boxes")
   B, m, n = A.shape
-  fro2 = np.maximum((A * A).sum((1, 2)), 1e-30)
-  eps = eps_rel * fro2
-  H = np.einsum("bki,bkj->bij", A, A) + eps[:, None, None] * np.eye(n)
-  c = -np.einsum("bki,bk->bi", A, b)
-  sigma = fro2 + eps
-  best_res = np.full(B, np.inf); best_x = np.zeros((B, n))
-  eye = np.eye(n)
-  for pat in itertools.product((0, 1, 2), repeat=n):
-    pat = np.array(pat)
-    free = pat == 1
-    xb = np.where(pat == 0, lo, np.where(pat == 2, hi, 0.0))
-    Mmat = np.where(free[:, None] & free[None, :], H, 0.0) + np.diag(~free * 1.0)
-    rhs = np.where(free, -c - np.einsum("bij,bj->bi", H, xb), xb)
-    x = np.linalg.solve(Mmat + 0 * eye, rhs[..., None])[..., 0]
-    F = np.einsum("bij,bj->bi", H, x) + c
-    res = np.abs(x - np.clip(x - F / sigma[:, None], lo, hi)).max(-1)
-    better = res < best_res
-    best_res = np.where(better, res, best_res)
-    best_x = np.where(better[:, None], x, best_x)
-  return best_x, best_res
+  Aa, ba = A, b
+  if damping:
+    d = np.sqrt(damping * np.sum(A * A, axis=(1, 2)))
+    Aa = np.concatenate([A, d[:, None, None] * np.eye(n)], axis=1)
+    ba = np.concatenate([b, np.zeros((B, n))], axis=1)
+  tol = 1e-12 * scale_of(lo, hi, np.zeros((B, 0)))[:, None, None]
+  best_f = np.full(B, np.inf); best_x = np.clip(np.zeros((B, n)), lo, hi)
+
+  def visit(S, Q, R):
+    nonlocal best_f, best_x
+    k = len(S)
+    fixed = [j for j in range(n) if j not in S]
+    # every assignment of the fixed variables to lower (0) / upper (1): (P, n - k)
+    pats = (np.arange(2 ** (n - k))[:, None] >> np.arange(n - k)[None, :]) & 1
+    xb = np.where(pats[None].astype(bool), hi[:, None, fixed], lo[:, None, fixed])  # (B, P, n-k)
+    rhs = ba[:, None, :] - np.einsum("bij,bpj->bpi", Aa[:, :, fixed], xb)  # (B, P, ma)
+    x = np.zeros((B, len(pats), n))
+    x[..., fixed] = xb
+    if k:
+      c = np.einsum("bik,bpi->bpk", Q, rhs)
+      xs = np.zeros_like(c)
+      with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        for i in reversed(range(k)):
+          t = c[..., i] - np.einsum("bj,bpj->bp", R[:, i, i + 1:], xs[..., i + 1:])
+          xs[..., i] = t / R[:, i, i][:, None]
+      x[..., S] = xs
+      ok = np.all(np.isfinite(xs), -1)
+      ok &= np.all((xs >= lo[:, None, S] - tol) & (xs <= hi[:, None, S] + tol), -1)
+    else:
+      ok = np.ones((B, len(pats)), bool)
+    x = np.clip(x, lo[:, None], hi[:, None])
+    r = np.einsum("bij,bpj->bpi", Aa, x) - ba[:, None, :]
+    f = np.where(ok, 0.5 * np.sum(r * r, -1), np.inf)
+    p = np.argmin(f, -1)
+    fp = f[np.arange(B), p]
+    better = fp < best_f
+    best_f = np.where(better, fp, best_f)
+    best_x = np.where(better[:, None], x[np.arange(B), p], best_x)
+    # children: add one column with a larger index (each subset visited once)
+    for j in range((S[-1] + 1) if S else 0, n):
+      if k + 1 > Aa.shape[1]:
+        break
+      v = Aa[:, :, j].copy()
+      rj = np.zeros((B, k + 1))
+      for _ in range(2):  # classical Gram-Schmidt, twice (orthogonal to rounding)
+        if k:
+          h = np.einsum("bik,bi->bk", Q, v)
+          v -= np.einsum("bik,bk->bi", Q, h)
+          rj[:, :k] += h
+      nv = np.linalg.norm(v, axis=-1)
+      rj[:, k] = nv
+      with np.errstate(divide="ignore", invalid="ignore"):
+        q = v / nv[:, None]
+      Rn = np.zeros((B, k + 1, k + 1)); Rn[:, :k, :k] = R; Rn[:, :, k] = rj
+      visit(S + [j], np.concatenate([Q, q[:, :, None]], -1), Rn)
+
+  visit([], np.zeros((B, Aa.shape[1], 0)), np.zeros((B, 0, 0)))
+  return best_x, best_f

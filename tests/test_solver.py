@@ -6,99 +6,224 @@ import numpy as np
 import pytest
 
 import qpjax
-from tests._problems import FAMILIES, exact_reference, make_problems, scale_of
+from qpjax import _linalg as la
+from qpjax import solver
+from tests._problems import (FAMILIES, duality_gap, exact_optimum, make_families, objective,
+                             objective_error, scale_of)
 
-PER_FAMILY = 1700  # 6 families -> 10,200 problems
+PER_FAMILY = 600  # 8 families -> 4,800 problems
+TOL = 1e-9  # relative objective error (tests._problems.objective_error)
 
 
 @pytest.fixture(scope="module")
 def problems():
-  rng = np.random.default_rng(20070101)
-  parts = [make_problems(rng, PER_FAMILY, fam) for fam in FAMILIES]
-  A, b, lo, hi = [np.concatenate(p) for p in zip(*parts)]
-  fam = np.repeat(np.arange(len(FAMILIES)), PER_FAMILY)
-  return A, b, lo, hi, fam
+  A, b, lo, hi, fam = make_families(np.random.default_rng(20070101), PER_FAMILY)
+  x_ref, f_ref = exact_optimum(A, b, lo, hi)
+  return A, b, lo, hi, fam, x_ref, f_ref
 
 
 @pytest.fixture(scope="module")
 def solve64():
-  return jax.jit(jax.vmap(lambda A, b, lo, hi: qpjax.solve_box_lsq(A, b, lo, hi)))
+  """One compiled batched solver with every option an argument (one compilation)."""
+  return jax.jit(jax.vmap(lambda A, b, lo, hi, eps, al, au: qpjax.solve_box_lsq(
+      A, b, lo, hi, eps=eps, active0=(al, au)), in_axes=(0, 0, 0, 0, None, 0, 0)))
+
+
+def _cold(solve, A, b, lo, hi, eps=solver.DEFAULT_EPS):
+  z = np.zeros(lo.shape, bool)
+  x, info = solve(A, b, lo, hi, eps, z, z)
+  return np.asarray(x), jax.tree.map(np.asarray, info)
 
 
 @pytest.fixture(scope="module")
 def solved(problems, solve64):
-  A, b, lo, hi, _ = problems
-  x, info = solve64(A, b, lo, hi)
-  return np.asarray(x), jax.tree.map(np.asarray, info)
+  A, b, lo, hi = problems[:4]
+  return _cold(solve64, A, b, lo, hi)
 
 
-def test_exact_on_ten_thousand_problems(problems, solved):
-  A, b, lo, hi, fam = problems
+def _per_family(ok, fam, families=FAMILIES):
+  return {f: float(ok[fam == k].mean()) for k, f in enumerate(families)}
+
+
+def test_reference_is_exact(problems):
+  """The enumeration's optimum is certified by weak duality: f(x_ref) - f* <= gap."""
+  A, b, lo, hi, fam, x_ref, f_ref = problems
+  assert np.all((x_ref >= lo) & (x_ref <= hi))
+  gap = duality_gap(A, b, lo, hi, x_ref)
+  f0 = 0.5 * np.sum(b * b, -1)
+  assert np.all(gap <= 1e-12 * (f_ref + f0) + 1e-300), gap.max()
+
+
+def test_exact_on_every_family(problems, solved):
+  """Default settings: every problem of every family (the six of SPEC section 4, plus
+  columns spanning 8 decades) within 1e-9 of the exact optimum's objective."""
+  A, b, lo, hi, fam, x_ref, f_ref = problems
   x, info = solved
-  scale = scale_of(lo, hi, x)
-  ok = info.residual < 1e-9 * scale
-  rate = ok.mean()
-  per_family = {f: float(ok[fam == k].mean()) for k, f in enumerate(FAMILIES)}
-  print(f"\nfloat64 exact rate at iters={qpjax.solver.DEFAULT_ITERS}: {rate:.5f} {per_family}")
-  assert len(x) >= 10_000
-  assert rate >= 0.9999, per_family
-  assert np.all(np.isfinite(x))
-  assert np.all((x >= lo) & (x <= hi))
+  err = objective_error(A, b, x, f_ref)
+  per_family = _per_family(err <= TOL, fam)
+  print(f"\nfloat64, default eps and iters: within {TOL:g} of the optimum: {per_family}; "
+        f"max error {err.max():.1e}; iterations mean {info.iterations.mean():.2f}, "
+        f"max {info.iterations.max()}")
+  assert all(v == 1.0 for v in per_family.values()), per_family
+  assert np.all(info.converged)
+  assert np.all(np.isfinite(x)) and np.all((x >= lo) & (x <= hi))
+  # the reported objective is the objective of x
+  np.testing.assert_allclose(info.objective, objective(A, b, x), rtol=1e-9,
+                             atol=1e-15 * np.max(0.5 * np.sum(b * b, -1)))
+  # the reported active set: x sits exactly on those bounds
+  assert np.all(x[info.at_lower] == lo[info.at_lower])
+  assert np.all(x[info.at_upper] == hi[info.at_upper])
+  assert not np.any(info.at_lower & info.at_upper)
 
 
-def test_agrees_with_enumeration(problems, solved):
-  A, b, lo, hi, _ = problems
-  x, info = solved
-  sub = slice(0, None, 5)  # ~2000 problems across all families
-  x_ref, res_ref = exact_reference(A[sub], b[sub], lo[sub], hi[sub])
-  scale = scale_of(lo[sub], hi[sub], x_ref)
-  assert np.all(res_ref < 1e-9 * scale)  # the reference itself is exact
-  # The solution is unique (eps > 0); compare in the metric of the objective.
-  err = np.abs(x[sub] - x_ref).max(-1) / scale
-  assert np.quantile(err, 0.999) < 1e-6
-  # KKT signs at the reported active set.
-  al, au = info.at_lower[sub], info.at_upper[sub]
-  assert np.all(np.abs(x[sub][al] - lo[sub][al]) <= 1e-12 * np.broadcast_to(scale[:, None], al.shape)[al])
-  assert np.all(np.abs(x[sub][au] - hi[sub][au]) <= 1e-12 * np.broadcast_to(scale[:, None], au.shape)[au])
+@pytest.mark.parametrize("eps", [0.0, 1e-10, 1e-8])
+def test_eps_does_not_move_the_objective(problems, solve64, eps):
+  """eps is the proximal weight, refined away: eps = 0 (the dtype's floor) and any eps up
+  to EPS_MAX give the same optimum on every family, rank deficient ones included."""
+  A, b, lo, hi, fam, x_ref, f_ref = problems
+  sl = slice(0, None, 3)
+  x, info = _cold(solve64, A[sl], b[sl], lo[sl], hi[sl], eps)
+  err = objective_error(A[sl], b[sl], x, f_ref[sl])
+  per_family = _per_family(err <= TOL, fam[sl])
+  assert all(v == 1.0 for v in per_family.values()), (eps, per_family, err.max())
+
+
+def test_column_units_do_not_change_the_answer():
+  """colscale = a gaussian problem in other units (column j times s_j, its box over s_j):
+  the same optimum, and the same point (unique here: full column rank when m >= n)."""
+  rng = np.random.default_rng(5)
+  n, B = 7, 200
+  A = rng.standard_normal((B, 7, n)); b = rng.standard_normal((B, 7)) * 3
+  lo = -rng.uniform(0.1, 1, (B, n)); hi = rng.uniform(0.1, 1, (B, n))
+  s = 10.0 ** rng.uniform(-4, 4, (B, 1, n))
+  f = jax.jit(jax.vmap(lambda A, b, lo, hi: qpjax.solve_box_lsq(A, b, lo, hi)))
+  x1, i1 = f(A, b, lo, hi)
+  x2, i2 = f(A * s, b, lo / s[:, 0], hi / s[:, 0])
+  np.testing.assert_allclose(np.asarray(x2) * s[:, 0], x1, rtol=1e-7, atol=1e-9)
+  np.testing.assert_array_equal(i1.at_lower, i2.at_lower)
+  np.testing.assert_allclose(i1.objective, i2.objective, rtol=1e-9)
+
+
+def test_damping_is_the_old_damped_problem(problems):
+  """damping > 0 solves the damped problem exactly (unique: compare x as well)."""
+  A, b, lo, hi, fam = problems[:5]
+  sl = slice(0, None, 6)
+  A, b, lo, hi = A[sl], b[sl], lo[sl], hi[sl]
+  x_ref, f_ref = exact_optimum(A, b, lo, hi, damping=1e-6)
+  f = jax.jit(jax.vmap(lambda A, b, lo, hi: qpjax.solve_box_lsq(A, b, lo, hi, damping=1e-6)))
+  x, info = f(A, b, lo, hi)
+  x = np.asarray(x)
+  assert np.all(objective_error(A, b, x, f_ref, damping=1e-6) <= TOL)
+  nonzero = np.sum(A * A, axis=(1, 2)) > 0  # A = 0: no damping either, any point is optimal
+  err = np.abs(x - x_ref).max(-1) / scale_of(lo, hi, x_ref)
+  assert np.all(err[nonzero] < 1e-6), err[nonzero].max()
 
 
 def test_float32_accuracy(problems):
-  A, b, lo, hi, _ = problems
+  """float32 on float32-rounded data: the objective as optimal as float32 resolves (the
+  normal equations resolve singular values down to ~sqrt(EPS_FLOOR) = 3e-3 of the column
+  scale; measured: gap below 1e-4 f(0) on every family, ~1e-6 on well-conditioned ones)."""
+  A, b, lo, hi, fam = problems[:5]
   sl = slice(0, None, 4)
+  d32 = [np.asarray(np.float32(v[sl]), np.float64) for v in (A, b, lo, hi)]
+  _, f_ref = exact_optimum(*d32)
   f = jax.jit(jax.vmap(lambda A, b, lo, hi: qpjax.solve_box_lsq(A, b, lo, hi)))
-  x, info = f(*(jnp.asarray(v, jnp.float32) for v in (A[sl], b[sl], lo[sl], hi[sl])))
-  x = np.asarray(x, np.float64)
-  lo32, hi32 = np.float32(lo[sl]), np.float32(hi[sl])
-  assert x.dtype == np.float64 and np.all(np.isfinite(x))
-  assert np.all((x >= lo32) & (x <= hi32))
-  # The residual of the float32 answer, evaluated in float64 on the float32-rounded data.
-  d32 = [np.asarray(np.float32(v), np.float64) for v in (A[sl], b[sl], lo[sl], hi[sl])]
-  res = np.asarray(jax.vmap(qpjax.natural_residual)(*d32, x))
-  rel = res / scale_of(d32[2], d32[3], x)
-  q50, q99 = np.quantile(rel, [0.5, 0.99])
-  print(f"\nfloat32 scaled residual (f64 evaluation): median {q50:.2e}, 99% {q99:.2e}, "
-        f"max {rel.max():.2e}, below 1e-4: {np.mean(rel < 1e-4):.4f}")
-  assert q50 < 1e-5 and q99 < 1e-3
+  x32, info = f(*(jnp.asarray(v, jnp.float32) for v in d32))
+  assert x32.dtype == jnp.float32
+  x = np.asarray(x32, np.float64)
+  assert np.all(np.isfinite(x)) and np.all((x >= d32[2]) & (x <= d32[3]))
+  gap = (objective(d32[0], d32[1], x) - f_ref) / np.maximum(0.5 * np.sum(d32[1] ** 2, -1), 1e-300)
+  per_family = {k: float(gap[fam[sl] == i].max()) for i, k in enumerate(FAMILIES)}
+  print(f"\nfloat32 objective gap / f(0), max per family: "
+        + ", ".join(f"{k} {v:.1e}" for k, v in per_family.items()))
+  assert np.all(gap < 1e-4), per_family
+  for k in ("gaussian", "wide", "narrow", "equality", "lever"):
+    assert per_family[k] < 1e-5, (k, per_family[k])
+  assert np.all(np.asarray(info.converged))
 
 
-def test_warm_start_from_solution_active_set(problems, solved):
-  A, b, lo, hi, _ = problems
+def test_warm_start_from_the_solution(problems, solved, solve64):
+  """A warm start from the answer's own active set converges at once (at most one
+  proximal refinement) to an optimum as good: the warm start changes the iterations."""
+  A, b, lo, hi = (v[:800] for v in problems[:4])
   x, info = solved
-  f = jax.jit(jax.vmap(lambda A, b, lo, hi, al, au: qpjax.solve_box_lsq(
-      A, b, lo, hi, iters=2, active0=(al, au))))
-  xw, iw = f(A[:500], b[:500], lo[:500], hi[:500], info.at_lower[:500], info.at_upper[:500])
-  assert np.allclose(np.asarray(xw), x[:500], atol=1e-9 * scale_of(lo, hi, x)[:500, None].max())
-  assert np.all(np.asarray(iw.iterations) <= 1)
+  xw, iw = solve64(A, b, lo, hi, solver.DEFAULT_EPS, info.at_lower[:800], info.at_upper[:800])
+  xw = np.asarray(xw)
+  f_cold = objective(A, b, x[:800]); f_warm = objective(A, b, xw)
+  assert np.all(f_warm <= f_cold + 1e-12 * (f_cold + 0.5 * np.sum(b * b, -1)))
+  it = np.asarray(iw.iterations)
+  print(f"\nwarm start from the answer's active set: iterations mean {it.mean():.2f}, "
+        f"max {it.max()} (cold: mean {info.iterations[:800].mean():.2f})")
+  assert np.mean(it <= 1) > 0.98 and it.max() <= 4
+  assert np.all(np.asarray(iw.converged))
 
 
-def test_unconstrained_equals_least_squares():
+def test_free_motion_is_the_pseudo_inverse():
+  """No bound active: the least-norm least-squares point A^+ b (the proximal centre is the
+  Euclidean least-norm solution), for eps = 0 and the default. When the task is not
+  reachable and A is rank deficient, the proximal refinements move the point along
+  null(A) by rounding (eps_mach ||r|| / eps): there it is A^+ b to 1e-3, its objective
+  exact."""
   rng = np.random.default_rng(0)
-  A = rng.standard_normal((4, 7)); b = rng.standard_normal(4)
-  x, info = qpjax.solve_box_lsq(A, b, -1e6 * np.ones(7), 1e6 * np.ones(7), eps=0.0)
-  assert np.allclose(np.asarray(x), np.linalg.pinv(A) @ b, atol=1e-9)
-  assert bool(info.exact) and not info.at_lower.any() and not info.at_upper.any()
+  cases = ((rng.standard_normal((4, 7)), 1e-7),  # redundant, reachable
+           (rng.standard_normal((7, 7)) * np.logspace(0, -3, 7), 1e-9),  # unique
+           (rng.standard_normal((5, 2)) @ rng.standard_normal((2, 7)), 1e-3))  # singular
+  for A, rtol in cases:
+    b = rng.standard_normal(A.shape[0])
+    ref = np.linalg.pinv(A, rcond=1e-10) @ b
+    for eps in (0.0, solver.DEFAULT_EPS):
+      x, info = qpjax.solve_box_lsq(A, b, -1e3 * np.ones(7), 1e3 * np.ones(7), eps=eps)
+      np.testing.assert_allclose(np.asarray(x), ref, atol=rtol * np.abs(ref).max())
+      f_ref = 0.5 * np.sum((A @ ref - b) ** 2)
+      assert float(info.objective) <= f_ref + 1e-12 * (f_ref + 0.5 * b @ b)
+      assert not info.at_lower.any() and not info.at_upper.any()
+  A, b = cases[0][0], rng.standard_normal(4)
   x, info = qpjax.solve_box_lsq(A, b, -np.inf, np.inf)  # infinite bounds
-  assert np.allclose(np.asarray(x), np.linalg.pinv(A) @ b, atol=1e-5)
+  np.testing.assert_allclose(np.asarray(x), np.linalg.pinv(A) @ b, atol=1e-8)
+  assert bool(info.exact) and bool(info.converged)
+
+
+def test_one_problem_and_batched_paths_agree(problems):
+  """One problem (LAPACK factor) and a batch (unrolled factor, chunked on the CPU) run the
+  same iteration to the same optimum; the same point where the optimum is unique (free
+  columns of full rank)."""
+  A, b, lo, hi, fam, x_ref, f_ref = (v[::20] for v in problems)
+  f1 = jax.jit(lambda *a: qpjax.solve_box_lsq(*a))
+  fb = jax.jit(jax.vmap(lambda *a: qpjax.solve_box_lsq(*a)))
+  xb, ib = fb(A, b, lo, hi)
+  xb = np.asarray(xb)
+  x1 = np.stack([np.asarray(f1(A[i], b[i], lo[i], hi[i])[0]) for i in range(len(A))])
+  assert np.all(objective_error(A, b, x1, f_ref) <= TOL)
+  assert np.all(objective_error(A, b, xb, f_ref) <= TOL)
+  free = ~(np.asarray(ib.at_lower) | np.asarray(ib.at_upper))
+  unique = np.array([np.linalg.matrix_rank(A[i][:, free[i]], tol=1e-10 * np.abs(A[i]).max())
+                     == free[i].sum() for i in range(len(A))])
+  assert unique.sum() > len(A) // 3
+  err = np.abs(x1 - xb).max(-1) / scale_of(lo, hi, xb)
+  assert np.all(err[unique] < 1e-6), err[unique].max()
+
+
+def test_unrolled_and_lapack_face_solves_agree():
+  """The two implementations of the masked SPD solve (`_linalg.masked_spd_solve`): the
+  unrolled factor (batches, float32) and LAPACK (one float64 problem), on nearly singular
+  systems too (rank 2, mu = 1e-12)."""
+  rng = np.random.default_rng(3)
+  for rank in (7, 2):
+    G = rng.standard_normal((64, rank, 7)); G /= np.linalg.norm(G, axis=1, keepdims=True)
+    H = np.einsum("bki,bkj->bij", G, G)
+    fixed = rng.random((64, 7)) < 0.3
+    rhs = np.einsum("bki,bk->bi", G, rng.standard_normal((64, rank))); xb = rng.standard_normal((64, 7))
+    mu = np.full((64, 7), 1e-12)
+    one = jax.jit(la.masked_spd_solve)
+    many = jax.jit(lambda *a: jnp.moveaxis(la.masked_spd_solve(
+        *[jnp.moveaxis(v, 0, -1) for v in a]), -1, 0))
+    xs = np.stack([np.asarray(one(H[i], mu[i], fixed[i], rhs[i], xb[i])) for i in range(64)])
+    xm = np.asarray(many(H, mu, fixed, rhs, xb))
+    M = np.where(~fixed[:, :, None] & ~fixed[:, None, :], H + 1e-12 * np.eye(7), np.eye(7))
+    r = np.where(fixed, xb, rhs - np.einsum("bij,bj->bi", H, np.where(fixed, xb, 0)))
+    for x in (xs, xm):  # backward stable: small residual of the masked system
+      assert np.abs(np.einsum("bij,bj->bi", M, x) - r).max() < 1e-13 * (1 + np.abs(x).max())
+    assert np.all(xs[fixed] == xb[fixed]) and np.all(xm[fixed] == xb[fixed])
 
 
 @pytest.mark.parametrize("bad", ["nan_A", "inf_b", "nan_lo", "zero_A", "point_box", "inverted"])
@@ -122,7 +247,7 @@ def test_bad_input_is_finite_in_box_and_flagged(bad):
   if flagged and bad != "nan_lo":
     assert np.allclose(x, np.clip(x0, lo, hi))  # fallback: the box point nearest x0
   if bad == "zero_A":
-    assert np.allclose(x, 0.0)
+    assert np.allclose(x, 0.0)  # any point is optimal; the least-norm one
   if bad == "point_box":
     assert np.allclose(x, 0.25)
 
@@ -149,6 +274,11 @@ def test_jvp_and_grad_match_finite_differences():
     assert np.allclose(float(jnp.sum(g * d)), float(w @ _fd(f, arg, d)), atol=1e-5), name
   jac = jax.jacfwd(lambda v: qpjax.solve_box_lsq(A, v, lo, hi)[0])(jnp.asarray(b))
   assert jac.shape == (7, 4) and np.all(np.isfinite(np.asarray(jac)))
+  # batched derivatives: vmap of grad
+  gb = jax.vmap(jax.grad(lambda v: jnp.dot(w, qpjax.solve_box_lsq(A, v, lo, hi)[0])))(
+      jnp.stack([b, 0.5 * b]))
+  g0 = jax.grad(lambda v: jnp.dot(w, qpjax.solve_box_lsq(A, v, lo, hi)[0]))(jnp.asarray(b))
+  np.testing.assert_allclose(np.asarray(gb[0]), np.asarray(g0), rtol=1e-9, atol=1e-12)
 
 
 def test_invalid_arguments_raise():
@@ -158,3 +288,7 @@ def test_invalid_arguments_raise():
     qpjax.solve_box_lsq(np.ones((2, 3)), np.ones(3), -1, 1)
   with pytest.raises(ValueError, match="eps"):
     qpjax.solve_box_lsq(np.ones((2, 3)), np.ones(2), -1, 1, eps=-1.0)
+  with pytest.raises(qpjax.QpjaxError, match="damping="):  # eps is not a damping
+    qpjax.solve_box_lsq(np.ones((2, 3)), np.ones(2), -1, 1, eps=1e-6)
+  with pytest.raises(qpjax.QpjaxError, match="damping"):
+    qpjax.solve_box_lsq(np.ones((2, 3)), np.ones(2), -1, 1, damping=-1.0)

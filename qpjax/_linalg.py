@@ -1,0 +1,154 @@
+r"""Unrolled small-matrix linear algebra in batch-trailing layout (for `qpjax.solver`).
+
+A vector of length k is an array of shape (k, *bs) and a matrix one of shape (k, k, *bs),
+where ``bs`` is the batch shape: () for one problem, (C,) for a chunk of C problems. The
+leading axes index the (tiny, static) matrix, the trailing axis the problems, so every
+operation below is a short, Python-unrolled sequence of elementwise operations over
+contiguous slabs of the batch: no gathers, no per-problem LAPACK call, no tiny-axis
+reductions on the minor axis (written on [B, 7] arrays under vmap instead, XLA's CPU backend
+runs gathers and minor-axis reductions: measured ~7e4 problems/s at B = 16k). One problem
+(bs = ()) runs the same code on (k,) vectors, a handful of fused kernels per step.
+
+`barrier` materialises values. Without it XLA's fusion recomputes a shared chain once per
+consumer (up to 9x duplication measured), and LLVM may rewrite a fused forward + backward
+substitution in a way that loses backward stability (measured: residual 2e-7 instead of
+2e-16 for a nearly singular system, under jit + vmap only).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def barrier(tree, on=True):
+  """`lax.optimization_barrier`: the values are computed once, here (off: identity, for
+  code that is differentiated in reverse mode: the barrier has no transpose)."""
+  return jax.lax.optimization_barrier(tree) if on else tree
+
+
+def bcast(v, like):
+  """v of shape bs (a per-problem scalar) broadcast against a (k, *bs) array."""
+  return jnp.expand_dims(v, tuple(range(jnp.ndim(like) - jnp.ndim(v))))
+
+
+def rows(k, like):
+  """The row index 0..k-1 as a (k, 1, ..., 1) int array broadcastable against `like`."""
+  return jnp.arange(k).reshape((k,) + (1,) * (jnp.ndim(like) - 1))
+
+
+def vsum(x):
+  """Sum over the leading (vector) axis: (k, *bs) -> bs."""
+  return jnp.sum(x, axis=0)
+
+
+def vany(x):
+  return jnp.any(x, axis=0)
+
+
+def vmin(x):
+  return jnp.min(x, axis=0)
+
+
+def vmax(x):
+  return jnp.max(x, axis=0)
+
+
+def dot(u, v):
+  """u^T v over the leading axis."""
+  return jnp.sum(u * v, axis=0)
+
+
+def symv(H, x):
+  """H x for H (k, k, *bs)."""
+  return jnp.sum(H * x[None], axis=1)
+
+
+def diag(H):
+  k = H.shape[0]
+  return jnp.stack([H[i, i] for i in range(k)])
+
+
+def first_max(scores, valid):
+  """One-hot (k, *bs) mask of the first maximiser of `scores` among the `valid` entries
+  (all False when none is valid): ``argmax(where(valid, scores, -inf))`` as a mask."""
+  k = scores.shape[0]
+  s = jnp.where(valid, scores, -jnp.inf)
+  idx = jnp.argmax(s, axis=0)
+  return (rows(k, s) == idx[None]) & vany(valid)[None]
+
+
+def chol_factor(G, barriers=True):
+  r"""Cholesky factorisation :math:`G = L L^T` of small SPD matrices G (k, k, *bs).
+
+  Returns the columns of L, ``cols[j]`` of shape (k - j, *bs) holding
+  :math:`L_{j:, j}`, and the reciprocal diagonal ``inv`` (k, *bs). A pivot below ``tiny``
+  (a numerically singular G) is floored, so the answer stays finite.
+  """
+  k = G.shape[0]
+  tiny = jnp.finfo(G.dtype).tiny * 1e6
+  cols, inv = [], []
+  for j in range(k):
+    c = G[j:, j]
+    for p in range(j):
+      c = c - cols[p][j - p:] * cols[p][j - p][None]
+    d = jax.lax.rsqrt(jnp.maximum(c[0], tiny))
+    cols.append(c * d[None])
+    inv.append(d)
+  inv = jnp.stack(inv)
+  return barrier((cols, inv), barriers)
+
+
+def chol_solve(factor, r, barriers=True):
+  """Solve :math:`L L^T y = r` (r of shape (k, *bs)) with a factor from `chol_factor`:
+  forward substitution by columns, then back substitution by rows."""
+  cols, inv = factor
+  k = len(cols)
+  z = []
+  rest = r
+  for i in range(k):
+    zi = rest[0] * inv[i]
+    z.append(zi)
+    rest = rest[1:] - cols[i][1:] * zi[None]
+  z = barrier(jnp.stack(z), barriers)
+  y = [None] * k
+  for i in reversed(range(k)):
+    t = z[i]
+    if i < k - 1:
+      t = t - jnp.sum(cols[i][1:] * jnp.stack(y[i + 1:]), axis=0)
+    y[i] = t * inv[i]
+  return jnp.stack(y)
+
+
+def masked_spd_solve(H, mu, fixed, rhs, xb, barriers=True):
+  r"""Solve the SPD system restricted to the free variables, the others fixed:
+
+  .. math::
+     (H + \mathrm{diag}\,\mu)_{FF}\, x_F = \mathrm{rhs}_F - H_{FB}\, x_B, \qquad x_B = xb_B,
+
+  with F the free (not `fixed`) indices: one unrolled Cholesky factorisation of the masked
+  matrix, whose fixed rows and columns are those of the identity.
+
+  Args:
+    H: (k, k, *bs) symmetric. mu: (k, *bs) diagonal terms added on the free part.
+    fixed: (k, *bs) bool. rhs: (k, *bs), read on F. xb: (k, *bs), read on B.
+    barriers: materialise the factor (off for reverse-mode differentiated code).
+  """
+  k = H.shape[0]
+  eye = rows(k, H) == jnp.arange(k).reshape((1, k) + (1,) * (H.ndim - 2))
+  free = ~fixed
+  M = jnp.where(free[:, None] & free[None, :], H + jnp.where(eye, mu[:, None], 0.0),
+                eye.astype(H.dtype))
+  xb0 = jnp.where(fixed, xb, 0.0)
+  r = jnp.where(fixed, xb, rhs - symv(H, xb0))
+  if H.ndim == 2 and H.dtype == jnp.float64:
+    # One problem: LAPACK's potrf and two trsv, three calls instead of ~25 fused kernels
+    # (the program's kernel count is what one problem's latency pays for). In float64 the
+    # masked matrix is safely positive definite: its free block has eigenvalues >= mu >=
+    # 1e-12 against a unit diagonal, far above Cholesky's backward error n^2 eps ~ 1e-14;
+    # float32 keeps the unrolled factor, whose pivots are floored.
+    L = jnp.linalg.cholesky(M)
+    return jax.lax.linalg.triangular_solve(L, jax.lax.linalg.triangular_solve(
+        L, r[:, None], left_side=True, lower=True), left_side=True, lower=True,
+        transpose_a=True)[:, 0]
+  return chol_solve(chol_factor(M, barriers), r, barriers)
