@@ -20,12 +20,19 @@ Per episode (the ranges are the leaves of `SamplingConfig`):
   (one ratio per episode, all joints; a_min scaled alike). The controller gets the robot's data-sheet
   estimates (`robot.limits`); the plant gets the scaled TRUE limits. Ratio 1 = exact estimates;
 * payload ~ U(0, payload_max) [kg] (used by the dynamic plant);
-* control period h ~ U(h_min, h_max) [s]; IBVS gain lam (fixed);
+* control period h ~ U(h_min, h_max) [s]; IBVS gain lam, or ~ U(lam, lam_max) when lam_max > lam (fast tasks
+  whose accelerations bind);
 * blocking position limit ~ Bernoulli(block_prob): of joints 1-4 the one that moves most from q0 to q_target
   gets its position limit (true and estimated alike) on the target side at the fraction U(block_min,
   block_max) of the way, so the controller has to brake at a limit and the target is out of reach for
   that joint (the best executable motion is what is measured). block_prob = 0 (the default) keeps the data
   sheet's limits.
+* target near the boundary singularity ~ Bernoulli(stretch_prob): the target candidates are drawn around the
+  stretched pose q_stretch (default `STRETCH_Q`: elbow E1 at 0.1 rad, the camera 0.84 m above the cube) instead
+  of q_home, so the arm has to reach out to its workspace boundary;
+* start near a limit ~ Bernoulli(near_limit_prob): one of joints 1-4, at random, gets a position limit (true and
+  estimated alike) U(near_min, near_max) [rad] from its start, on a random side (toward the target it is a
+  blocking limit right away; away from it the joint must not be pushed past it by the others' motion).
 
 `SamplingConfig` is a pytree (all numeric fields traced; `n_candidates` static), so a sweep can vmap or
 differentiate over it; `make_config(**overrides)` validates concrete values and raises `QpjaxError`
@@ -63,6 +70,9 @@ class SamplingConfig:
     payload_max: () [kg]; h_min, h_max: () control period range [s]; lam: () IBVS gain [1/s].
     block_prob: () probability of a blocking position limit; block_min, block_max: () its position as a
       fraction of the blocked joint's way from q0 to q_target.
+    near_limit_prob: () probability of a start near a limit; near_min, near_max: () its distance [rad].
+    q_stretch: (n,) a stretched pose that sees the cube; stretch_prob: () probability of a target around it.
+    lam_max: () IBVS gains ~ U(lam, lam_max) when lam_max > lam (else lam for every episode).
     n_candidates: draws per configuration for the feasibility filter (static).
   """
 
@@ -85,19 +95,33 @@ class SamplingConfig:
   block_prob: jax.Array
   block_min: jax.Array
   block_max: jax.Array
+  q_stretch: jax.Array
+  stretch_prob: jax.Array
+  near_limit_prob: jax.Array
+  near_min: jax.Array
+  near_max: jax.Array
+  lam_max: jax.Array
   n_candidates: int = dataclasses.field(default=16, metadata=dict(static=True))
 
 
 DEFAULTS = dict(start_std=0.1, target_std=0.1, q_margin=0.05, margin_px=40.0, z_min=0.15,
                 focal_err=0.1, depth_err=0.5, noise_max=1.0, latency_prob=0.5,
                 accel_ratio_min=0.5, accel_ratio_max=2.0, payload_max=5.0, h_min=0.01, h_max=0.02, lam=4.0,
-                block_prob=0.0, block_min=0.3, block_max=0.7, n_candidates=16)
+                block_prob=0.0, block_min=0.3, block_max=0.7, stretch_prob=0.0, near_limit_prob=0.0, near_min=0.005,
+                near_max=0.1, lam_max=0.0, n_candidates=16)
+# The PA10 reaching out over the default cube: elbow E1 = 0.1 rad (0 is the boundary singularity), S2 such that
+# the wrist is above the cube (0.45 sin S2 + 0.5 sin(S2 + E1) = 0.65 m), W1 = pi - S2 - E1 (camera looking
+# straight down, 0.84 m above the cube).
+STRETCH_Q = (0.0, 0.70210, 0.0, 0.1, 0.0, 2.33949, 0.0)
+# The default sweep's mixture (`experiments.sweep`): a quarter of the episodes each with a blocking limit, a
+# start near a limit and a target near the boundary singularity, IBVS gains up to 3x (accelerations bind).
+MIXTURE = dict(block_prob=0.25, near_limit_prob=0.25, stretch_prob=0.25, lam_max=12.0)
 BLOCK_JOINTS = 4  # a blocking limit goes on one of the first 4 (big) joints
 
 FIELDS = tuple(f.name for f in dataclasses.fields(SamplingConfig))
 
 
-def make_config(q_home=ibvs.HOME_Q, **overrides) -> SamplingConfig:
+def make_config(q_home=ibvs.HOME_Q, q_stretch=STRETCH_Q, **overrides) -> SamplingConfig:
   """A validated `SamplingConfig` (host side): `DEFAULTS` updated by `overrides`.
 
   Raises:
@@ -117,12 +141,16 @@ def make_config(q_home=ibvs.HOME_Q, **overrides) -> SamplingConfig:
       raise QpjaxError(f"SamplingConfig: {name} must be >= 0, got {v[name]!r}")
   if not v["focal_err"] < 1:
     raise QpjaxError(f"SamplingConfig: focal_err must be < 1, got {v['focal_err']!r}")
-  for name in ("latency_prob", "block_prob"):
+  for name in ("latency_prob", "block_prob", "near_limit_prob", "stretch_prob"):
     if not 0 <= v[name] <= 1:
       raise QpjaxError(f"SamplingConfig: {name} must be in [0, 1], got {v[name]!r}")
   if not 0 < v["block_min"] <= v["block_max"] < 1:
     raise QpjaxError(f"SamplingConfig: need 0 < block_min <= block_max < 1, got {v['block_min']!r}, "
                      f"{v['block_max']!r}")
+  if not 0 < v["near_min"] <= v["near_max"]:
+    raise QpjaxError(f"SamplingConfig: need 0 < near_min <= near_max, got {v['near_min']!r}, {v['near_max']!r}")
+  if v["lam_max"] < 0:
+    raise QpjaxError(f"SamplingConfig: lam_max must be >= 0 (0: a fixed lam), got {v['lam_max']!r}")
   for lo, hi in (("accel_ratio_min", "accel_ratio_max"), ("h_min", "h_max")):
     if not 0 < v[lo] <= v[hi]:
       raise QpjaxError(f"SamplingConfig: need 0 < {lo} <= {hi}, got {v[lo]!r}, {v[hi]!r}")
@@ -131,9 +159,13 @@ def make_config(q_home=ibvs.HOME_Q, **overrides) -> SamplingConfig:
   if int(v["n_candidates"]) < 2:
     raise QpjaxError(f"SamplingConfig: n_candidates must be >= 2, got {v['n_candidates']!r}")
   q_home = np.asarray(q_home, float)
+  q_stretch = np.asarray(q_stretch, float)
+  if q_stretch.shape != q_home.shape:
+    raise QpjaxError(f"SamplingConfig: q_stretch {q_stretch.shape} must have the shape of q_home {q_home.shape}")
   f = lambda x: jnp.asarray(float(x))
   kw = {k: f(val) for k, val in v.items() if k != "n_candidates"}
-  return SamplingConfig(q_home=jnp.asarray(q_home), n_candidates=int(v["n_candidates"]), **kw)
+  return SamplingConfig(q_home=jnp.asarray(q_home), q_stretch=jnp.asarray(q_stretch),
+                        n_candidates=int(v["n_candidates"]), **kw)
 
 
 def config_to_dict(cfg: SamplingConfig) -> dict:
@@ -151,6 +183,8 @@ class Factors(NamedTuple):
   focal_scale, depth_scale, noise_std [px], latency (0/1), accel_ratio, payload [kg], h [s]: as in `Episode`;
   start_err: () initial feature error max_i |s_i(q0) - s*_i| [px];
   block: () int32, the joint (0-based) with a blocking position limit, -1 if none;
+  near_limit: () int32, the joint (0-based) that starts near a limit, -1 if none; lam: () the IBVS gain [1/s];
+  stretch: () bool, the target was drawn around the stretched pose;
   q_target: (n,) the target configuration (s* = s(q_target));
   start_fallback, target_fallback: () bool, no random draw was feasible and q_home was used.
   """
@@ -164,6 +198,9 @@ class Factors(NamedTuple):
   h: jax.Array
   start_err: jax.Array
   block: jax.Array
+  near_limit: jax.Array
+  lam: jax.Array
+  stretch: jax.Array
   q_target: jax.Array
   start_fallback: jax.Array
   target_fallback: jax.Array
@@ -192,12 +229,16 @@ def sample_one(scene: ibvs.IbvsScene, cfg: SamplingConfig, key: jax.Array, index
   lo, hi = lim.q_min + cfg.q_margin, lim.q_max - cfg.q_margin
   home = jnp.clip(cfg.q_home, lo, hi)
 
-  def candidates(kk, std):
-    d = std * jax.random.normal(kk, (K, n))
-    d = d.at[K - 1].set(0.0)  # the last candidate is q_home (feasible, see check_config)
-    return jnp.clip(home + d, lo, hi)
+  stretch = jax.random.bernoulli(jax.random.fold_in(k, 2), cfg.stretch_prob)
+  centre = jnp.where(stretch, jnp.clip(cfg.q_stretch, lo, hi), home)
 
-  cands = jnp.concatenate([candidates(ks[0], cfg.start_std), candidates(ks[1], cfg.target_std)])
+  def candidates(kk, std, c):
+    d = std * jax.random.normal(kk, (K, n))
+    c = jnp.broadcast_to(c, (K, n)).at[K - 1].set(home)  # the last candidate is q_home (feasible, check_config)
+    d = d.at[K - 1].set(0.0)
+    return jnp.clip(c + d, lo, hi)
+
+  cands = jnp.concatenate([candidates(ks[0], cfg.start_std, home), candidates(ks[1], cfg.target_std, centre)])
   feats, ok = jax.vmap(lambda q: _feasible(scene, cfg, q))(cands)  # (2K, m), (2K,)
   i0 = jnp.argmax(ok[:K])  # first feasible start (index K-1 = home if none)
   i1 = jnp.argmax(ok[K:])
@@ -223,18 +264,32 @@ def sample_one(scene: ibvs.IbvsScene, cfg: SamplingConfig, key: jax.Array, index
   mid = q0 + frac * way
   q_min = jnp.where(blocked & at & (way < 0), mid, lim.q_min.astype(dt))
   q_max = jnp.where(blocked & at & (way > 0), mid, lim.q_max.astype(dt))
+  # a start near a limit (its own keys: the draws above do not change)
+  kn = jax.random.split(jax.random.fold_in(k, 1), 5)
+  jn = jax.random.randint(kn[0], (), 0, BLOCK_JOINTS)
+  up = jax.random.bernoulli(kn[1], 0.5)
+  gap = jax.random.uniform(kn[2], (), minval=cfg.near_min, maxval=cfg.near_max).astype(dt)
+  near = jax.random.bernoulli(kn[3], cfg.near_limit_prob)
+  atn = near & (jnp.arange(n) == jn)
+  q_max = jnp.where(atn & up, jnp.minimum(q_max, q0 + gap), q_max)
+  q_min = jnp.where(atn & ~up, jnp.maximum(q_min, q0 - gap), q_min)
+  lam_lo = cfg.lam.astype(dt)
+  lam = jnp.where(cfg.lam_max > cfg.lam,
+                  jax.random.uniform(kn[4], (), minval=lam_lo, maxval=jnp.maximum(cfg.lam_max, cfg.lam).astype(dt)),
+                  lam_lo)
   est = JointLimits(q_min=q_min, q_max=q_max, v_max=lim.v_max.astype(dt),
                     a_max=lim.a_max.astype(dt), a_min=lim.a_min.astype(dt))
   true = JointLimits(q_min=est.q_min, q_max=est.q_max, v_max=est.v_max, a_max=est.a_max * ratio,
                      a_min=est.a_min * ratio)
   ep = Episode(q0=q0, s_star=s_star, limits=est, true_limits=true, focal_scale=focal_scale,
                depth_scale=depth_scale, noise_std=noise_std, latency=latency, payload=payload, h=h,
-               lam=cfg.lam.astype(dt), key=ks[9])
+               lam=lam, key=ks[9])
   d = (s0 - s_star).reshape(-1, 2)
   start_err = jnp.max(jnp.sqrt(jnp.sum(d * d, -1)))
   fac = Factors(focal_scale=focal_scale, depth_scale=depth_scale, noise_std=noise_std, latency=latency,
                 accel_ratio=ratio, payload=payload, h=h, start_err=start_err,
-                block=jnp.where(blocked, jb, -1).astype(jnp.int32), q_target=q_target,
+                block=jnp.where(blocked, jb, -1).astype(jnp.int32),
+                near_limit=jnp.where(near, jn, -1).astype(jnp.int32), lam=lam, stretch=stretch, q_target=q_target,
                 start_fallback=~jnp.any(ok[:K - 1]), target_fallback=~jnp.any(ok[K:2 * K - 1]))
   return ep, fac
 
@@ -261,6 +316,12 @@ def check_config(scene: ibvs.IbvsScene, cfg: SamplingConfig) -> None:
   lim = scene.robot.limits
   home = jnp.clip(cfg.q_home, lim.q_min + cfg.q_margin, lim.q_max - cfg.q_margin)
   s, ok = jax.jit(lambda q: _feasible(scene, cfg, q))(home)
+  if float(cfg.stretch_prob) > 0:
+    st = jnp.clip(cfg.q_stretch, lim.q_min + cfg.q_margin, lim.q_max - cfg.q_margin)
+    s2, ok2 = jax.jit(lambda q: _feasible(scene, cfg, q))(st)
+    if not bool(ok2):
+      raise QpjaxError(f"SamplingConfig: q_stretch does not see the tracked points margin_px = "
+                       f"{float(cfg.margin_px)} inside the image (features {np.asarray(s2)})")
   if not bool(ok):
     raise QpjaxError(f"SamplingConfig: q_home does not see the tracked points margin_px = "
                      f"{float(cfg.margin_px)} inside the image in front of the camera (features {np.asarray(s)})")
