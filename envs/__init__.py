@@ -3,6 +3,7 @@
 Only this package imports MuJoCo; `qpjax` itself is pure JAX (DESIGN.md).
 """
 
+from envs import _mjx_import  # noqa: F401 -- first: imports mujoco.mjx without the absent-Warp messages
 from envs.robots import Kinematics
 from envs.robots import Robot
 from envs.robots import kinematics

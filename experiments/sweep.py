@@ -17,23 +17,33 @@ capped by the constant estimate) on the same episodes as "qp" with the constant 
 lag-aware bound (`envs.dynamics.SERVO_MODELS`: lag = the servos' lag matrix, the measured velocity and a
 disturbance observer; lagdiag, lagonly = ablations; docs/lag_bounds.md); "qp@torque+lag" both.
 
-Chunked and resumable: the episodes are processed in chunks of --chunk; each chunk's per-episode metrics
-are written atomically (temp file + os.replace) to OUT/chunks/<controller>/chunk_00012.npz. A restarted
-run skips the chunks that exist, so an interrupted and resumed sweep equals an uninterrupted one.
-OUT/config.json stamps the settings that define the episodes; resuming with other settings is an error
-(--controllers may change: new controllers get their own chunks).
+Chunked, resumable, checked (docs/sweep_runs.md): the episodes are processed in chunks of --chunk; each
+chunk's per-episode metrics are written atomically (temp file + os.replace) to
+OUT/chunks/<controller>/chunk_00012.npz and its SHA-256 to OUT/manifest.json (rewritten atomically after
+every chunk). A restarted run skips the chunks whose checksum matches, so an interrupted and resumed sweep
+equals an uninterrupted one; a chunk that is truncated, corrupt, missing from the manifest or made by
+other code is recomputed with a warning (--report-only leaves it out with a warning).
+OUT/config.json stamps the settings that define the episodes and the code version (`code`: the git commit
+and whether the tree was dirty, the package version, the SHA-256 of `EPISODE_SOURCES`, library
+versions). Resuming refuses other settings or other episode-defining sources (`code.source_sha256`); it
+warns about another commit with the same sources, a dirty tree and other library versions. --controllers
+may change: new controllers get their own chunks.
 
 Sharding: each chunk is padded to a multiple of the device count and sharded over all devices
 (`envs.sharding`: 1-D mesh on the episode axis, shard_map, no communication).
-Multi-host: start the same command on every host with --distributed (`jax.distributed.initialize()`
-reads the coordinator address / process count / id from the cluster environment, e.g. SLURM, or from
-JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID); every process samples and runs its shard of
-each chunk, results are all-gathered, and process 0 writes the files (OUT must be on a shared disk only
-for resuming from another host).
+Multi-process / multi-host: start the same command in every process with --distributed
+(`envs.sharding.initialize_distributed`: --coordinator / --num-processes / --process-id, else
+JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID, else JAX's cluster detection, e.g. SLURM).
+Process 0 decides which chunks to run and tells the others; every process samples and runs its shard of
+each chunk, results are all-gathered, and only process 0 reads or writes OUT (so OUT needs to be on
+process 0's disk only). docs/sweep_runs.md has the SLURM and localhost commands.
 
-Outputs in OUT (also rebuilt by --report-only): report.md (summary table), summary.json, episodes.csv and
-episodes.json (every episode's factors and metrics, per controller), success_vs_<factor>.png,
-conv_time_hist.png, timing.json (compile and run seconds, episodes/s per controller, devices).
+Outputs in OUT (also rebuilt by --report-only): report.md (first lines: which controller did best on what,
+the command and code version; then the summary table), summary.json, episodes.csv and episodes.json (every
+episode's factors and metrics, per controller), success_vs_<factor>.png, conv_time_hist.png (each figure
+captioned with the command and code version), timing.json (compile and run seconds, episodes/s per
+controller, devices). Progress: one bar per phase (compile, run, report) on stderr; warnings are one line.
+Bad input (flags, --set fields, --config files, controller names) ends in one line `... error: ...`, status 2.
 
 Compiled programs are cached on disk (--cache-dir, jax's persistent compilation cache), so a second
 run with the same shapes skips compilation.
@@ -44,34 +54,121 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import functools
+import hashlib
+import io
 import json
 import math
 import os
+import shlex
 import sys
 import tempfile
 import time
+import zipfile
 
 import numpy as np
 
+from experiments import _cli
+from experiments import _provenance
+from qpjax.errors import QpjaxError
+
+PROG = "python -m experiments.sweep"
 DEFAULTS = dict(episodes=512, steps=150, chunk=256, plant="kinematic", substeps=0,
                 controllers="qp,inverse_jacobian,wln,gpm,iterative_gpm", out="results/sweep", seed=0, tol_px=1.0,
                 float32=False, cache_dir=os.path.expanduser("~/.cache/qpjax/xla"), compile_workers=2,
                 max_chunks=0, distributed=False, sampling={})
+CONFIG_TYPES = dict(controllers=(str, list), tol_px=float)  # other keys: the type of their default
+PLANTS = ("kinematic", "dynamic")
 
 FACTORS = ("accel_ratio", "depth_scale", "focal_scale", "noise_std", "latency", "payload", "h", "start_err",
            "block")
 STAMP_KEYS = ("episodes", "steps", "chunk", "plant", "substeps", "seed", "tol_px", "float32")
+# the files that define the episodes and the per-episode metrics (relative to the repository root): a resumed
+# run refuses chunks made when their SHA-256 differed. experiments/ (chunking, report) is not among them.
+EPISODE_SOURCES = ("envs/sampling.py", "envs/runner.py", "envs/plants.py", "envs/ibvs.py", "envs/robots.py",
+                   "envs/dynamics.py", "envs/assets/*.xml", "qpjax/*.py")
+MANIFEST = "manifest.json"
+_warn = functools.partial(_cli.warn, PROG)
+
+
+# ----------------------------------------------------------------------------------------------- arguments
+
+def _sampling_types() -> dict:
+  from envs import sampling
+  return {k: (int if isinstance(v, int) and not isinstance(v, bool) else float) for k, v in sampling.DEFAULTS.items()}
+
+
+def _check_sampling(where: str, samp) -> dict:
+  """Field names and value types of a sampling override dict (values are range-checked by
+  `envs.sampling.make_config` in `run`)."""
+  if not isinstance(samp, dict):
+    raise QpjaxError(f"{where} must be an object of sampling fields, got {samp!r}")
+  types = _sampling_types()
+  out = {}
+  for k, v in samp.items():
+    if k == "q_home":
+      if not (isinstance(v, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
+        raise QpjaxError(f"{where}.q_home must be a list of numbers, got {v!r}")
+      out[k] = [float(x) for x in v]
+    elif k not in types:
+      raise QpjaxError(f"{where}.{k}: unknown sampling field; known: {sorted(types) + ['q_home']}")
+    else:
+      out[k] = _cli.check_value(f"{where}.{k}", v, types[k])
+  return out
+
+
+def split_controller(name: str) -> tuple[str, str | None]:
+  """'qp@torque+lag' -> ('qp', 'torque+lag'); 'wln' -> ('wln', None)."""
+  ctrl, _, spec = name.partition("@")
+  return ctrl, (spec or None)
+
+
+def check_controllers(names) -> None:
+  """Controller names: `qpjax.CONTROLLERS` keys, optionally '@' + at most one limits and one servo model
+  joined by '+' (servo models with the QP controller only).
+
+  Raises:
+    QpjaxError: naming --controllers and the bad name.
+  """
+  import qpjax
+  from envs import dynamics
+  known = (f"known: {sorted(qpjax.CONTROLLERS)}, optionally '@' + models joined by '+': limits models "
+           f"{sorted(dynamics.LIMITS_MODELS)}, servo models {sorted(dynamics.SERVO_MODELS)} (QP only)")
+  if not names:
+    raise QpjaxError(f"--controllers: no controller given; {known}")
+  if len(set(names)) != len(names):
+    raise QpjaxError(f"--controllers: a name is repeated in {names}")
+  for n in names:
+    ctrl, spec = split_controller(n)
+    if ctrl not in qpjax.CONTROLLERS:
+      raise QpjaxError(f"--controllers {n}: unknown controller {ctrl!r}; {known}")
+    kinds = []
+    for m in [x for x in (spec or "").split("+") if x]:
+      if m in dynamics.LIMITS_MODELS:
+        kinds.append("limits")
+      elif m in dynamics.SERVO_MODELS:
+        kinds.append("servo")
+      else:
+        raise QpjaxError(f"--controllers {n}: unknown limits model or servo model {m!r}; {known}")
+    if len(set(kinds)) != len(kinds):
+      raise QpjaxError(f"--controllers {n}: at most one limits model and one servo model; {known}")
+    if "servo" in kinds and qpjax.CONTROLLERS[ctrl] is not qpjax.qp_control:
+      raise QpjaxError(f"--controllers {n}: servo models (lag) need the QP controller")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-  """Flags override the JSON --config file, which overrides DEFAULTS."""
-  p = argparse.ArgumentParser(prog="python -m experiments.sweep", description=__doc__.split("\n\n")[0],
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  """Flags override the JSON --config file, which overrides DEFAULTS.
+
+  Raises:
+    SystemExit(2): a malformed flag (one line on stderr). QpjaxError: a bad --config file, --set item,
+    controller name or value, naming the flag or field.
+  """
+  p = _cli.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
+                          formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--config", help="JSON file with any of the keys below (and 'sampling': {field: value})")
   p.add_argument("--episodes", type=int, help=f"number of episodes (default {DEFAULTS['episodes']})")
   p.add_argument("--steps", type=int, help=f"control steps T per episode (default {DEFAULTS['steps']})")
   p.add_argument("--chunk", type=int, help=f"episodes per chunk (default {DEFAULTS['chunk']})")
-  p.add_argument("--plant", choices=("kinematic", "dynamic"), help="kinematic (ramp) or dynamic (MJX)")
+  p.add_argument("--plant", choices=PLANTS, help="kinematic (ramp) or dynamic (MJX)")
   p.add_argument("--substeps", type=int, help="dynamic plant physics steps per period (0: ceil(h_max/2ms))")
   p.add_argument("--controllers", help=f"comma-separated names (default {DEFAULTS['controllers']})")
   p.add_argument("--out", help=f"output folder (default {DEFAULTS['out']})")
@@ -82,49 +179,67 @@ def parse_args(argv=None) -> argparse.Namespace:
   p.add_argument("--compile-workers", dest="compile_workers", type=int, help="parallel compiles (default 2)")
   p.add_argument("--max-chunks", dest="max_chunks", type=int,
                  help="stop after writing this many chunk files (0 = all; for tests / time slicing)")
-  p.add_argument("--distributed", action="store_true", default=None, help="multi-host: jax.distributed.initialize()")
+  p.add_argument("--distributed", action="store_true", default=None,
+                 help="multi-process: envs.sharding.initialize_distributed() (docs/sweep_runs.md)")
+  p.add_argument("--coordinator", help="with --distributed: coordinator HOST:PORT (default: "
+                 "JAX_COORDINATOR_ADDRESS or the cluster's)")
+  p.add_argument("--num-processes", dest="num_processes", type=int, help="with --distributed: process count")
+  p.add_argument("--process-id", dest="process_id", type=int, help="with --distributed: this process's id")
   p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
                  help="envs.sampling.SamplingConfig overrides, e.g. accel_ratio_min=1 noise_max=0")
   p.add_argument("--report-only", action="store_true", help="only rebuild the report from OUT/chunks")
   a = p.parse_args(argv)
   cfg = dict(DEFAULTS)
-  cfg["sampling"] = {}
   if a.config:
-    with open(a.config) as fh:
-      user = json.load(fh)
-    unknown = set(user) - set(DEFAULTS)
-    if unknown:
-      p.error(f"unknown key(s) in {a.config}: {sorted(unknown)}")
-    cfg.update(user)
+    cfg.update(_cli.load_config(a.config, DEFAULTS, CONFIG_TYPES))
   for k in DEFAULTS:
     v = getattr(a, k, None)
     if v is not None and k != "sampling":
       cfg[k] = v
-  samp = dict(cfg.get("sampling") or {})
-  for item in a.set:
-    if "=" not in item:
-      p.error(f"--set expects FIELD=VALUE, got {item!r}")
-    k, v = item.split("=", 1)
-    samp[k] = float(v)
+  where = f"--config {a.config}: sampling" if a.config else "sampling"
+  samp = _check_sampling(where, cfg.get("sampling") or {}) if cfg.get("sampling") else {}
+  if a.set:
+    samp.update(_cli.parse_assignments(a.set, _sampling_types(), "--set"))
   cfg["sampling"] = samp
-  if isinstance(cfg["controllers"], (list, tuple)):
+  if isinstance(cfg["controllers"], list):
+    if not all(isinstance(c, str) for c in cfg["controllers"]):
+      raise QpjaxError(f"--config {a.config}: controllers must be a list of names, got {cfg['controllers']!r}")
     cfg["controllers"] = ",".join(cfg["controllers"])
-  ns = argparse.Namespace(**cfg, report_only=a.report_only)
-  for k in ("episodes", "steps", "chunk"):
-    if getattr(ns, k) < 1:
-      p.error(f"--{k} must be >= 1")
-  return ns
+  def src(k):  # where a value came from, for the error message
+    flag = "--" + k.replace("_", "-")
+    return flag if getattr(a, k, None) is not None or not a.config else f"--config {a.config}: {k}"
+
+  if cfg["plant"] not in PLANTS:
+    raise QpjaxError(f"{src('plant')} must be one of {list(PLANTS)}, got {cfg['plant']!r}")
+  for k, lo in (("episodes", 1), ("steps", 1), ("chunk", 1), ("substeps", 0), ("compile_workers", 1),
+                ("max_chunks", 0)):
+    if cfg[k] < lo:
+      raise QpjaxError(f"{src(k)} must be >= {lo}, got {cfg[k]}")
+  if not (math.isfinite(cfg["tol_px"]) and cfg["tol_px"] > 0):
+    raise QpjaxError(f"{src('tol_px')} must be > 0, got {cfg['tol_px']}")
+  if not cfg["out"]:
+    raise QpjaxError(f"{src('out')} must not be empty")
+  if a.num_processes is not None and a.num_processes < 1:
+    raise QpjaxError(f"--num-processes must be >= 1, got {a.num_processes}")
+  if a.process_id is not None and a.process_id < 0:
+    raise QpjaxError(f"--process-id must be >= 0, got {a.process_id}")
+  launch = dict(coordinator=a.coordinator, num_processes=a.num_processes, process_id=a.process_id)
+  if any(v is not None for v in launch.values()):
+    cfg["distributed"] = True
+  if not a.report_only:
+    check_controllers([c for c in cfg["controllers"].split(",") if c])
+  return argparse.Namespace(**cfg, **launch, report_only=a.report_only)
 
 
-# ----------------------------------------------------------------------------------------------- running
+# ----------------------------------------------------------------------------------------------- files
 
-def _atomic_savez(path: str, **arrays) -> None:
-  d = os.path.dirname(path)
+def _atomic_write_bytes(path: str, data: bytes) -> None:
+  d = os.path.dirname(path) or "."
   os.makedirs(d, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp_", suffix=".npz")
+  fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp_")
   try:
     with os.fdopen(fd, "wb") as fh:
-      np.savez(fh, **arrays)
+      fh.write(data)
     os.replace(tmp, path)
   except BaseException:
     if os.path.exists(tmp):
@@ -133,70 +248,299 @@ def _atomic_savez(path: str, **arrays) -> None:
 
 
 def _atomic_write_text(path: str, text: str) -> None:
-  d = os.path.dirname(path) or "."
-  os.makedirs(d, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp_")
-  with os.fdopen(fd, "w") as fh:
-    fh.write(text)
-  os.replace(tmp, path)
+  _atomic_write_bytes(path, text.encode())
+
+
+def _npz_bytes(**arrays) -> bytes:
+  buf = io.BytesIO()
+  np.savez(buf, **arrays)
+  return buf.getvalue()
+
+
+def chunk_name(controller: str, c: int) -> str:
+  """The chunk's key in the manifest: '<controller>/chunk_00012.npz' (relative to OUT/chunks)."""
+  return f"{controller}/chunk_{c:05d}.npz"
 
 
 def chunk_path(out: str, controller: str, c: int) -> str:
   return os.path.join(out, "chunks", controller, f"chunk_{c:05d}.npz")
 
 
+def read_manifest(out: str) -> dict | None:
+  """OUT/manifest.json ({'format': 1, 'chunks': {name: {sha256, bytes, first, episodes, source_sha256,
+  code}}}), None if absent; an unreadable one warns and counts as empty (every chunk is then recomputed)."""
+  path = os.path.join(out, MANIFEST)
+  if not os.path.exists(path):
+    return None
+  try:
+    with open(path) as fh:
+      man = json.load(fh)
+    if not isinstance(man, dict) or not isinstance(man.get("chunks"), dict):
+      raise ValueError("no 'chunks' object")
+    return man
+  except (OSError, ValueError) as e:
+    _warn(f"{path} is unreadable ({e}); treating every chunk as unverified")
+    return {"format": 1, "chunks": {}}
+
+
+def _file_sha256(path: str) -> tuple[str, int]:
+  h = hashlib.sha256()
+  n = 0
+  with open(path, "rb") as fh:
+    for block in iter(lambda: fh.read(1 << 20), b""):
+      h.update(block)
+      n += len(block)
+  return h.hexdigest(), n
+
+
+def check_chunk(out: str, name: str, manifest: dict | None, source_sha256: str | None = None) -> str | None:
+  """Why the chunk file `name` can't be used (None: it can). With a manifest: missing from it, size or SHA-256
+  mismatch, or (if `source_sha256` is given) made by other episode-defining code. Without one (folders from
+  before checksums): it must load as an npz with an 'index' array."""
+  path = os.path.join(out, "chunks", name)
+  if not os.path.exists(path):
+    return "missing"
+  if manifest is None:
+    try:
+      with np.load(path) as z:
+        for k in z.files:
+          z[k]
+        if "index" not in z.files:
+          return "unreadable (no 'index' array)"
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as e:
+      return f"unreadable ({type(e).__name__}: {e})"
+    return None
+  entry = manifest["chunks"].get(name)
+  if entry is None:
+    return "not in the manifest (written by an interrupted run or copied in)"
+  sha, size = _file_sha256(path)
+  if size != entry.get("bytes") or sha != entry.get("sha256"):
+    return (f"checksum mismatch (truncated or corrupt: {size} bytes, sha256 {sha[:12]}, manifest "
+            f"{entry.get('bytes')} bytes, {str(entry.get('sha256'))[:12]})")
+  if source_sha256 is not None and entry.get("source_sha256") != source_sha256:
+    return f"made by other code ({entry.get('code')}, sources {str(entry.get('source_sha256'))[:12]})"
+  return None
+
+
+def load_chunks(out: str, controller: str, manifest="auto") -> dict[str, np.ndarray]:
+  """The usable chunks of one controller concatenated in episode order (keys: index, m_<metric>, f_<factor>).
+
+  Every chunk is checked (`check_chunk`) against `manifest` (default: OUT/manifest.json if present);
+  unusable ones are left out with a warning."""
+  if isinstance(manifest, str):
+    manifest = read_manifest(out)
+  d = os.path.join(out, "chunks", controller)
+  files = sorted(f for f in os.listdir(d) if f.startswith("chunk_") and f.endswith(".npz")) if os.path.isdir(d) else []
+  parts = []
+  for f in files:
+    name = f"{controller}/{f}"
+    why = check_chunk(out, name, manifest)
+    if why:
+      _warn(f"chunk {name}: {why}; left out of the report (rerun the sweep without --report-only to recompute it)")
+      continue
+    with np.load(os.path.join(d, f)) as z:
+      parts.append({k: z[k] for k in z.files})
+  if not parts:
+    return {}
+  return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+# ----------------------------------------------------------------------------------------------- stamp
+
+@functools.lru_cache(maxsize=1)
+def running_code() -> dict:
+  """The code version of this process (`_provenance.code_version(EPISODE_SOURCES)`), computed once: the first
+  call stands for the code this process imported, even if the files change on disk later."""
+  return _provenance.code_version(EPISODE_SOURCES)
+
+
+def make_stamp(args, sampling_dict: dict, substeps: int, code: dict) -> dict:
+  """config.json: the settings that define the episodes, the code version and (informational) the command."""
+  stamp = {k: getattr(args, k) for k in STAMP_KEYS}
+  stamp["substeps"] = substeps if args.plant == "dynamic" else 0
+  stamp["sampling"] = sampling_dict
+  stamp["code"] = code
+  return json.loads(json.dumps(stamp))
+
+
+def compare_stamps(old: dict, new: dict, path: str) -> list[str]:
+  """Warnings for a resume from the stamp `old` with `new`.
+
+  Raises:
+    QpjaxError: other settings (STAMP_KEYS, sampling), no code version in `old`, or other episode-defining
+      sources (`code.source_sha256`).
+  """
+  diffs = [f"{k}: {old.get(k)!r} -> {new[k]!r}" for k in STAMP_KEYS if old.get(k) != new[k]]
+  os_, ns_ = old.get("sampling") or {}, new["sampling"]
+  diffs += [f"sampling.{k}: {os_.get(k)!r} -> {ns_.get(k)!r}" for k in sorted(set(os_) | set(ns_))
+            if os_.get(k) != ns_.get(k)]
+  if diffs:
+    raise QpjaxError(f"{path} was written with other settings ({'; '.join(diffs)}); use another --out or "
+                     "delete it")
+  oc, nc = old.get("code"), new["code"]
+  if not oc:
+    raise QpjaxError(f"{path} has no code version (written before code stamps): its chunks can't be checked "
+                     "against this code; use another --out (--report-only still reads it)")
+  if oc.get("source_sha256") != nc["source_sha256"]:
+    raise QpjaxError(f"{path}: its chunks were made by other episode-defining code (sources "
+                     f"{oc.get('source_sha256', '')[:12]} at {_provenance.describe(oc)}, now "
+                     f"{nc['source_sha256'][:12]} at {_provenance.describe(nc)}; files: "
+                     f"{' '.join(EPISODE_SOURCES)}); use another --out")
+  warns = []
+  if _provenance.describe(oc) != _provenance.describe(nc):
+    warns.append(f"resuming a run started at {_provenance.describe(oc)} with {_provenance.describe(nc)} "
+                 "(same episode-defining sources)")
+  libs = [f"{k} {v} -> {nc['libraries'].get(k)}" for k, v in (oc.get("libraries") or {}).items()
+          if v != nc["libraries"].get(k)]
+  if libs:
+    warns.append(f"other library versions than the run's start ({', '.join(libs)}): results may differ in "
+                 "the last bits")
+  return warns
+
+
+def dirty_warning(code: dict) -> str | None:
+  g = code.get("git")
+  if not g or not g.get("dirty"):
+    return None
+  srcs = set(code["source_files"])
+  mine = [f for f in g["changed"] if f in srcs]
+  what = (f"episode-defining files changed: {' '.join(mine[:6])}{' ...' if len(mine) > 6 else ''}" if mine
+          else f"{len(g['changed'])} other file(s) changed")
+  return (f"uncommitted changes at commit {g['commit'][:12]} ({what}); the stamp's source hash "
+          f"{code['source_sha256'][:12]} identifies the episode-defining code, the commit alone does not")
+
+
+def command_line(stamp: dict, controllers, out: str) -> str:
+  """The canonical command that reproduces a run with this stamp (non-default sampling fields as --set)."""
+  from envs import ibvs, sampling
+  s = stamp
+  parts = ["python", "-m", "experiments.sweep", "--episodes", str(s["episodes"]), "--steps", str(s["steps"]),
+           "--chunk", str(s["chunk"]), "--plant", s["plant"]]
+  if s["plant"] == "dynamic":
+    parts += ["--substeps", str(s["substeps"])]
+  parts += ["--seed", str(s["seed"]), "--tol-px", format(s["tol_px"], "g")]
+  if s["float32"]:
+    parts.append("--float32")
+  parts += ["--controllers", ",".join(controllers), "--out", out]
+  samp = s.get("sampling") or {}
+  sets = [f"{k}={format(v, 'g') if isinstance(v, float) else v}" for k, v in samp.items()
+          if k in sampling.DEFAULTS and v != sampling.DEFAULTS[k]]
+  if sets:
+    parts += ["--set", *sets]
+  cmd = shlex.join(parts)
+  if "q_home" in samp and not np.allclose(samp["q_home"], ibvs.HOME_Q):
+    cmd += "  # plus sampling.q_home in a --config file"
+  return cmd
+
+
+# ----------------------------------------------------------------------------------------------- running
+
+def _process_local(robot):
+  """`robot` with its MJX model on this process's first device. `mjx.put_model(m)` (envs.robots.load_robot)
+  places it on `jax.devices()[0]`, which in a multi-process run belongs to process 0: the other processes
+  would hold a model they can't address ("Closing over jax.Array that spans non-addressable devices")."""
+  import dataclasses
+
+  import jax
+  from mujoco import mjx
+  if jax.process_count() == 1:
+    return robot
+  return dataclasses.replace(robot, mjx_model=mjx.put_model(robot.mj_model, device=jax.local_devices()[0]))
+
+
+def _plan(args, names, stamp, n_chunks) -> dict:
+  """Process 0: check / write the stamp, check the existing chunks; the (chunk, controller) pairs to run."""
+  try:
+    os.makedirs(args.out, exist_ok=True)
+  except OSError as e:
+    raise QpjaxError(f"--out {args.out}: cannot create it ({e.strerror or e})") from None
+  stamp_path = os.path.join(args.out, "config.json")
+  warns = []
+  w = dirty_warning(stamp["code"])
+  if w:
+    warns.append(w)
+  if os.path.exists(stamp_path):
+    try:
+      with open(stamp_path) as fh:
+        old = json.load(fh)
+    except (OSError, ValueError) as e:
+      raise QpjaxError(f"{stamp_path} is unreadable ({e}); use another --out or delete it") from None
+    warns += compare_stamps(old, stamp, stamp_path)
+  command = command_line(stamp, names, args.out)
+  _atomic_write_text(stamp_path, json.dumps({**stamp, "controllers": names, "command": command}, indent=1))
+  manifest = read_manifest(args.out)
+  src = stamp["code"]["source_sha256"]
+  pairs = []
+  for c in range(n_chunks):
+    for n in names:
+      name = chunk_name(n, c)
+      if not os.path.exists(chunk_path(args.out, n, c)):
+        pairs.append((c, n))
+        continue
+      why = check_chunk(args.out, name, manifest if manifest is not None else {"chunks": {}}, src)
+      if why:
+        warns.append(f"chunk {name}: {why}; recomputing it")
+        pairs.append((c, n))
+  remaining = max(0, len(pairs) - args.max_chunks) if args.max_chunks else 0
+  if args.max_chunks:
+    pairs = pairs[:args.max_chunks]
+  for w in warns:
+    _warn(w)
+  return dict(pairs=pairs, remaining=remaining, error=None)
+
+
 def run(args: argparse.Namespace) -> dict:
-  """Run (or resume) the sweep; returns the timing dict. Writes chunks, timing.json and the report."""
+  """Run (or resume) the sweep; returns the timing dict. Process 0 writes chunks, the manifest, timing.json
+  and the report.
+
+  Raises:
+    QpjaxError: bad settings or sampling values, a stamp mismatch (`compare_stamps`).
+  """
   import jax
   if args.distributed:
     from envs import sharding as _sh
-    _sh.initialize_distributed()
+    _sh.initialize_distributed(getattr(args, "coordinator", None), getattr(args, "num_processes", None),
+                               getattr(args, "process_id", None))
   jax.config.update("jax_enable_x64", not args.float32)
   if args.cache_dir:
     jax.config.update("jax_compilation_cache_dir", args.cache_dir)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-  import jax.numpy as jnp
   from tqdm import tqdm
 
   import qpjax
-  from envs import ibvs, plants, runner, sampling, sharding
-  from qpjax.errors import QpjaxError
+  from envs import dynamics, ibvs, plants, robots, runner, sampling, sharding
 
-  from envs import dynamics
   names = [c for c in args.controllers.split(",") if c]
-  split = {c: (c.split("@", 1) + [None])[:2] for c in names}
-  scene = ibvs.make_ibvs_scene()
-  models = {}
-  bad = [c for c, (ctrl, _) in split.items() if ctrl not in qpjax.CONTROLLERS]
-  if bad or not names:
-    raise QpjaxError(f"unknown controller(s) {bad}; known: {sorted(qpjax.CONTROLLERS)}, optionally "
-                     f"'@' + models joined by '+': limits models {sorted(dynamics.LIMITS_MODELS)}, servo "
-                     f"models {sorted(dynamics.SERVO_MODELS)} (QP only)")
-  for c, (ctrl, spec) in split.items():
-    models[c] = dynamics.make_models(scene.robot, spec)
-    if models[c][1] is not None and qpjax.CONTROLLERS[ctrl] is not qpjax.qp_control:
-      raise QpjaxError(f"controller {c!r}: servo models (lag) need the QP controller")
+  check_controllers(names)
+  split = {c: split_controller(c) for c in names}
+  scene = ibvs.make_ibvs_scene(_process_local(robots.load_pa10()))
+  models = {c: dynamics.make_models(scene.robot, spec) for c, (_, spec) in split.items()}
   cfg = sampling.make_config(**args.sampling)
   sampling.check_config(scene, cfg)
   substeps = args.substeps or max(1, math.ceil(float(cfg.h_max) / 0.002 - 1e-9))
   plant = (plants.kinematic_plant("ramp") if args.plant == "kinematic"
            else plants.dynamic_plant(scene.robot, n_substeps=substeps))
 
-  stamp = {k: getattr(args, k) for k in STAMP_KEYS}
-  stamp["substeps"] = substeps if args.plant == "dynamic" else 0
-  stamp["sampling"] = sampling.config_to_dict(cfg)
   main_proc = jax.process_index() == 0
-  os.makedirs(args.out, exist_ok=True)
-  stamp_path = os.path.join(args.out, "config.json")
-  if os.path.exists(stamp_path):
-    with open(stamp_path) as fh:
-      old = json.load(fh)
-    old.pop("controllers", None)
-    if old != json.loads(json.dumps(stamp)):
-      raise QpjaxError(f"{stamp_path} was written with other settings; use another --out or delete it:\n"
-                       f"  old {old}\n  new {stamp}")
+  code = running_code()
+  stamp = make_stamp(args, sampling.config_to_dict(cfg), substeps, code)
+  n_chunks = -(-args.episodes // args.chunk)
+  plan = None
   if main_proc:
-    _atomic_write_text(stamp_path, json.dumps({**stamp, "controllers": names}, indent=1))
+    try:
+      plan = _plan(args, names, stamp, n_chunks)
+    except QpjaxError as e:
+      if jax.process_count() == 1:
+        raise
+      plan = dict(pairs=[], remaining=0, error=str(e))
+  plan = sharding.broadcast_json(plan)
+  if plan["error"]:
+    raise QpjaxError(plan["error"])
+  pairs = [(int(c), n) for c, n in plan["pairs"]]
+  todo = {}
+  for c, n in pairs:
+    todo.setdefault(c, []).append(n)
+  needed = [n for n in names if any(n == m for _, m in pairs)]
 
   mesh = sharding.episode_mesh()
   B = sharding.padded_size(args.chunk, mesh)
@@ -206,44 +550,58 @@ def run(args: argparse.Namespace) -> dict:
   runners = {n: sharding.shard_batched(jax.vmap(functools.partial(
       runner.run_episode, scene, qpjax.CONTROLLERS[split[n][0]], T=args.steps, plant=plant, tol_px=args.tol_px,
       limits_model=models[n][0], servo_model=models[n][1])), mesh)
-      for n in names}
-
-  n_chunks = -(-args.episodes // args.chunk)
-  todo = [(c, [n for n in names if not os.path.exists(chunk_path(args.out, n, c))]) for c in range(n_chunks)]
-  todo = [(c, ns) for c, ns in todo if ns]
+      for n in needed}
   timing = {n: dict(compile_s=0.0, run_s=0.0, episodes=0) for n in names}
   timing["_sampler"] = dict(compile_s=0.0, run_s=0.0, episodes=0)
-  compiled, futures = {}, {}
-  pool = concurrent.futures.ThreadPoolExecutor(max(1, args.compile_workers))
+  manifest = (read_manifest(args.out) or {"format": 1, "chunks": {}}) if main_proc else None
+  commit = _provenance.describe(code)
 
   def compile_one(fn, *a):
     t = time.perf_counter()
     c = fn.lower(*a).compile()
     return c, time.perf_counter() - t
 
-  written = 0
-  stopped = False
-  bar = tqdm(total=sum(len(ns) for _, ns in todo), unit="chunk", desc="sweep", disable=not main_proc)
-  t_all = time.perf_counter()
-  for c, ns in todo:
-    idx = sharding.global_array(np.arange(c * args.chunk, c * args.chunk + B, dtype=np.int32), mesh)
-    if "_sampler" not in compiled:
-      compiled["_sampler"], timing["_sampler"]["compile_s"] = compile_one(sampler, key, idx)
+  def indices(c):
+    return sharding.global_array(np.arange(c * args.chunk, c * args.chunk + B, dtype=np.int32), mesh)
+
+  def sample(c):
     t = time.perf_counter()
-    eps, fac = compiled["_sampler"](key, idx)
+    eps, fac = compiled["_sampler"](key, indices(c))
     jax.block_until_ready(eps)
     timing["_sampler"]["run_s"] += time.perf_counter() - t
+    timing["_sampler"]["episodes"] += min(args.chunk, args.episodes - c * args.chunk)
+    return eps, sharding.gather(fac)
+
+  t_all = time.perf_counter()
+  compiled = {}
+  first = None
+  if pairs:  # phase 1: compile (the sampler, then every controller still needed, in parallel threads)
+    cbar = tqdm(total=1 + len(needed), unit="program", desc="compile", disable=not main_proc)
+    cbar.set_postfix_str("sampler")
+    c0 = pairs[0][0]
+    compiled["_sampler"], timing["_sampler"]["compile_s"] = compile_one(sampler, key, indices(c0))
+    cbar.update(1)
+    first = (c0, *sample(c0))
+    with concurrent.futures.ThreadPoolExecutor(max(1, args.compile_workers)) as pool:
+      futures = {pool.submit(compile_one, runners[n], first[1]): n for n in needed}
+      cbar.set_postfix_str(", ".join(needed))
+      for f in concurrent.futures.as_completed(futures):
+        n = futures[f]
+        compiled[n], timing[n]["compile_s"] = f.result()
+        cbar.update(1)
+        cbar.set_postfix_str(f"{n} done")
+    cbar.close()
+  timing["_compile_wall_s"] = time.perf_counter() - t_all
+
+  # phase 2: run
+  t_run = time.perf_counter()
+  total = sum(min(args.chunk, args.episodes - c * args.chunk) for c, _ in pairs)
+  bar = tqdm(total=total, unit="episode", desc="run", disable=not main_proc or not pairs)
+  for c, ns in todo.items():
+    eps, fac_np = first[1:] if first is not None and first[0] == c else sample(c)
     valid = min(args.chunk, args.episodes - c * args.chunk)
-    timing["_sampler"]["episodes"] += valid
-    fac_np = sharding.gather(fac)
-    for n in names:  # compile every controller still needed, in parallel threads
-      if n not in compiled and n not in futures and any(n in x for _, x in todo):
-        futures[n] = pool.submit(compile_one, runners[n], eps)
     for n in ns:
-      if n not in compiled:
-        bar.set_postfix_str(f"compiling {n}")
-        compiled[n], timing[n]["compile_s"] = futures.pop(n).result()
-      bar.set_postfix_str(n)
+      bar.set_postfix_str(f"{n}, chunk {c + 1}/{n_chunks}")
       t = time.perf_counter()
       m, _ = compiled[n](eps)
       jax.block_until_ready(m)
@@ -254,27 +612,29 @@ def run(args: argparse.Namespace) -> dict:
         arrays = {f"m_{k}": np.asarray(v)[:valid] for k, v in m._asdict().items()}
         arrays.update({f"f_{k}": np.asarray(v)[:valid] for k, v in fac_np._asdict().items()})
         arrays["index"] = np.arange(c * args.chunk, c * args.chunk + valid)
-        _atomic_savez(chunk_path(args.out, n, c), **arrays)
-      written += 1
-      bar.update(1)
-      if args.max_chunks and written >= args.max_chunks:
-        stopped = True
-        break
-    if stopped:
-      break
+        data = _npz_bytes(**arrays)
+        _atomic_write_bytes(chunk_path(args.out, n, c), data)
+        manifest["chunks"][chunk_name(n, c)] = dict(
+            sha256=hashlib.sha256(data).hexdigest(), bytes=len(data), first=c * args.chunk, episodes=valid,
+            source_sha256=code["source_sha256"], code=commit)
+        _atomic_write_text(os.path.join(args.out, MANIFEST), json.dumps(manifest, indent=0, sort_keys=True))
+      bar.update(valid)
   bar.close()
-  pool.shutdown(wait=True, cancel_futures=True)
+  complete = plan["remaining"] == 0
   for n in names + ["_sampler"]:
     tm = timing[n]
     tm["episodes_per_s"] = tm["episodes"] / tm["run_s"] if tm["run_s"] > 0 else None
+  timing["_run_wall_s"] = time.perf_counter() - t_run
   timing["_total_s"] = time.perf_counter() - t_all
   timing["_devices"] = dict(count=jax.device_count(), processes=jax.process_count(),
                             kind=jax.devices()[0].device_kind, platform=jax.devices()[0].platform,
                             cpu_count=os.cpu_count())
-  timing["_complete"] = not stopped
+  timing["_complete"] = complete
+  timing["_process"] = jax.process_index()
   if main_proc:
-    _atomic_write_text(os.path.join(args.out, "timing.json"), json.dumps(timing, indent=1))
-    if not stopped:
+    if pairs or not os.path.exists(os.path.join(args.out, "timing.json")):
+      _atomic_write_text(os.path.join(args.out, "timing.json"), json.dumps(timing, indent=1))
+    if complete:
       write_report(args.out, names, n_episodes=args.episodes)
   return timing
 
@@ -290,19 +650,6 @@ def wilson(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
   centre = (p + z * z / (2 * n)) / den
   half = z / den * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
   return (max(0.0, centre - half), min(1.0, centre + half))
-
-
-def load_chunks(out: str, controller: str) -> dict[str, np.ndarray]:
-  """All chunks of one controller concatenated in episode order (keys: index, m_<metric>, f_<factor>)."""
-  d = os.path.join(out, "chunks", controller)
-  files = sorted(f for f in os.listdir(d) if f.startswith("chunk_") and f.endswith(".npz")) if os.path.isdir(d) else []
-  if not files:
-    return {}
-  parts = []
-  for f in files:
-    with np.load(os.path.join(d, f)) as z:
-      parts.append({k: z[k] for k in z.files})
-  return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
 def episode_table(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -389,7 +736,8 @@ def _bins(x: np.ndarray, nb: int = 8):
   return out
 
 
-def _plots(out: str, tables: dict[str, dict]) -> list[str]:
+def _plots(out: str, tables: dict[str, dict], provenance: str = "") -> list[str]:
+  """success_vs_<factor>.png and conv_time_hist.png, each captioned with `provenance` (command, code version)."""
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
@@ -415,8 +763,10 @@ def _plots(out: str, tables: dict[str, dict]) -> list[str]:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
+    if provenance:
+      _provenance.caption(fig, provenance)
     f = f"success_vs_{fac}.png"
-    fig.savefig(os.path.join(out, f), dpi=110)
+    fig.savefig(os.path.join(out, f), dpi=110, metadata=_provenance.png_metadata(provenance))
     plt.close(fig)
     files.append(f)
   fig, ax = plt.subplots(figsize=(5, 3.5))
@@ -428,7 +778,9 @@ def _plots(out: str, tables: dict[str, dict]) -> list[str]:
   ax.set_ylabel("episodes")
   ax.legend(fontsize=7)
   fig.tight_layout()
-  fig.savefig(os.path.join(out, "conv_time_hist.png"), dpi=110)
+  if provenance:
+    _provenance.caption(fig, provenance)
+  fig.savefig(os.path.join(out, "conv_time_hist.png"), dpi=110, metadata=_provenance.png_metadata(provenance))
   plt.close(fig)
   files.append("conv_time_hist.png")
   return files
@@ -438,20 +790,118 @@ def _fmt(x, spec=".3g") -> str:
   return "-" if x is None else format(x, spec)
 
 
+def _names(ns) -> str:
+  return ns[0] if len(ns) == 1 else ", ".join(ns[:-1]) + " and " + ns[-1] + " (tie)"
+
+
+def verdict(summary: dict) -> list[str]:
+  """Sentences saying which controller did best on what (success, crossings, convergence time, non-finite
+  values), with the numbers, computed from a `write_report` summary."""
+  if not summary:
+    return ["No results yet."]
+  names = list(summary)
+  one = len(names) == 1
+  out = []
+
+  def ranked(key, higher):
+    vals = sorted({summary[n][key] for n in names if summary[n][key] is not None}, reverse=higher)
+    return [[n for n in names if summary[n][key] == v] for v in vals]
+
+  def ci(n):
+    s = summary[n]
+    return f"{s['success']:.3f} [{s['success_ci95'][0]:.3f}, {s['success_ci95'][1]:.3f}]"
+
+  r = ranked("success", True)
+  best = r[0]
+  s = summary[best[0]]
+  what = "Success" if one else "Highest success" if len(r) > 1 else "Success (every controller the same)"
+  who = _names(best) + ", " if len(r) > 1 or one else ""
+  text = (f"{what}: {who}{ci(best[0])} ({round(s['success'] * s['episodes'])} of {s['episodes']} episodes, "
+          "95 % Wilson interval)")
+  if len(r) > 1:
+    nxt = r[1]
+    sep = summary[best[0]]["success_ci95"][0] > max(summary[n]["success_ci95"][1] for n in nxt)
+    text += (f"; next: {_names(nxt)}, {ci(nxt[0])}; the intervals "
+             + ("separate." if sep else "overlap, so this ranking is not conclusive."))
+  else:
+    text += "."
+  out.append(text)
+
+  r = ranked("crossing_episodes", False)
+  best, worst = r[0], r[-1]
+  s = summary[best[0]]
+  what = ("Episodes crossing a true position limit" if one else "Fewest episodes crossing a true position limit"
+          if len(r) > 1 else "Episodes crossing a true position limit (every controller the same)")
+  who = _names(best) + ", " if len(r) > 1 or one else ""
+  text = (f"{what}: {who}{s['crossing_episodes']} of "
+          f"{s['episodes']} (worst crossing {1e3 * s['worst_crossing_max_rad']:.3g} mrad)")
+  if len(r) > 1:
+    w = summary[worst[0]]
+    text += (f"; most: {_names(worst)}, {w['crossing_episodes']} of {w['episodes']} (worst "
+             f"{1e3 * w['worst_crossing_max_rad']:.3g} mrad).")
+  else:
+    text += "."
+  out.append(text)
+
+  r = ranked("median_conv_time_s", False)
+  if not r:
+    out.append("No controller converged in any episode (convergence time undefined).")
+  else:
+    best, s = r[0], summary[r[0][0]]
+    what = "Median convergence time" if one else "Fastest median convergence"
+    text = (f"{what} (converged episodes only): {_names(best)}, "
+            f"{s['median_conv_time_s']:.3f} s over {s['converged']} converged episodes")
+    if len(r) > 1:
+      w = summary[r[-1][0]]
+      text += f"; slowest: {_names(r[-1])}, {w['median_conv_time_s']:.3f} s over {w['converged']}"
+    never = [n for n in names if summary[n]["median_conv_time_s"] is None]
+    text += (f"; never converged: {', '.join(never)}." if never else ".")
+    out.append(text)
+
+  bad = [n for n in names if summary[n]["nonfinite_episodes"]]
+  out.append("No non-finite values in any episode." if not bad else
+             "Non-finite values in " + ", ".join(f"{n} ({summary[n]['nonfinite_episodes']} episodes)" for n in bad)
+             + ".")
+  return out
+
+
 def write_report(out: str, controllers=None, n_episodes: int | None = None) -> dict:
-  """Build summary.json, episodes.csv/json, plots and report.md from OUT/chunks; returns the summary."""
+  """Build summary.json, episodes.csv/json, plots and report.md from the usable chunks in OUT/chunks
+  (`load_chunks`); returns the summary.
+
+  Raises:
+    QpjaxError: OUT has no chunks folder.
+  """
+  from tqdm import tqdm
   cdir = os.path.join(out, "chunks")
+  if not os.path.isdir(cdir):
+    raise QpjaxError(f"--out {out}: no chunks to report ({cdir} does not exist)")
   if controllers is None:
-    controllers = sorted(os.listdir(cdir)) if os.path.isdir(cdir) else []
+    controllers = sorted(d for d in os.listdir(cdir) if os.path.isdir(os.path.join(cdir, d)))
+  cfgp = os.path.join(out, "config.json")
+  try:
+    stamp = json.load(open(cfgp)) if os.path.exists(cfgp) else {}
+  except (OSError, ValueError) as e:
+    _warn(f"{cfgp} is unreadable ({e}); the report has no settings")
+    stamp = {}
+  if n_episodes is None:
+    n_episodes = stamp.get("episodes")
+  manifest = read_manifest(out)
+  if manifest is None and controllers:
+    _warn(f"{out} has no {MANIFEST} (written before chunk checksums): chunks are only checked to be readable")
+  bar = tqdm(total=len(controllers) + 2, unit="step", desc="report")
   tables, breakdown = {}, {}
   for n in controllers:
-    data = load_chunks(out, n)
+    bar.set_postfix_str(n)
+    data = load_chunks(out, n, manifest)
     if data:
       tables[n] = episode_table(data)
       breakdown[n] = crossing_breakdown(data)
+    bar.update(1)
   summary = {n: {**summarize(t), "crossings": breakdown[n]} for n, t in tables.items()}
   _atomic_write_text(os.path.join(out, "summary.json"), json.dumps(summary, indent=1))
   # every episode, long format (controller column)
+  bar.set_postfix_str("episodes.csv/json")
   header = ["controller"] + list(next(iter(tables.values())).keys()) if tables else ["controller"]
   lines = [",".join(header)]
   for n, t in tables.items():
@@ -461,15 +911,26 @@ def write_report(out: str, controllers=None, n_episodes: int | None = None) -> d
   _atomic_write_text(os.path.join(out, "episodes.csv"), "\n".join(lines) + "\n")
   _atomic_write_text(os.path.join(out, "episodes.json"), json.dumps(
       {n: {k: v.tolist() for k, v in t.items()} for n, t in tables.items()}))
-  plots = _plots(out, tables) if tables else []
+  bar.update(1)
+  code = stamp.get("code")
+  version = _provenance.describe(code) if code else "unknown code version (stamp without one)"
+  made_by = sorted({e.get("code") for e in (manifest or {"chunks": {}})["chunks"].values() if e.get("code")})
+  command = command_line(stamp, controllers, out) if "episodes" in stamp else None
+  prov = f"{command or 'python -m experiments.sweep --out ' + out}  @ {version}"
+  bar.set_postfix_str("plots")
+  plots = _plots(out, tables, prov) if tables else []
+  bar.update(1)
+  bar.close()
   timing = {}
   tpath = os.path.join(out, "timing.json")
   if os.path.exists(tpath):
     with open(tpath) as fh:
       timing = json.load(fh)
-  cfgp = os.path.join(out, "config.json")
-  stamp = json.load(open(cfgp)) if os.path.exists(cfgp) else {}
-  md = ["# Monte Carlo robustness sweep", ""]
+  md = ["# Monte Carlo robustness sweep", ""] + verdict(summary) + [""]
+  md += [f"Produced by `{command}`" if command else "Produced by an unknown command (no config.json)",
+         f"at code version {version}" + (f" (chunks made at {', '.join(made_by)})" if made_by and made_by != [version]
+                                         else "") + "; settings and code stamp in config.json, chunk checksums in "
+         f"{MANIFEST}.", ""]
   if stamp:
     md += [f"Episodes {stamp.get('episodes')}, T = {stamp.get('steps')} steps, plant {stamp.get('plant')}, "
            f"seed {stamp.get('seed')}, success tolerance {stamp.get('tol_px')} px.", "",
@@ -501,8 +962,10 @@ def write_report(out: str, controllers=None, n_episodes: int | None = None) -> d
                 f"{' / '.join(f'{1e3 * x:.3g}' for x in b['worst_by_joint_rad'])} | "
                 f"{b.get('at_blocked_joint', '-')} / {b.get('at_other_joints', '-')} | "
                 f"{b.get('crossed_joints_saturated', '-')} |")
-  if n_episodes is not None and any(s["episodes"] != n_episodes for s in summary.values()):
-    md += ["", f"Incomplete: some controllers have fewer than {n_episodes} episodes."]
+  missing = [n for n in controllers if n not in summary]
+  if (n_episodes is not None and any(s["episodes"] != n_episodes for s in summary.values())) or missing:
+    md += ["", f"Incomplete: some controllers have fewer than {n_episodes} episodes"
+           + (f" (none: {', '.join(missing)})" if missing else "") + "."]
   if timing.get("_devices"):
     md += ["", f"Devices: {timing['_devices']}; total wall time of the last run {timing.get('_total_s', 0):.1f} s "
            "(episodes/s: run time only, compile excluded; see timing.json)."]
@@ -518,18 +981,26 @@ def write_report(out: str, controllers=None, n_episodes: int | None = None) -> d
   return summary
 
 
-def main(argv=None) -> int:
+def _main(argv=None) -> int:
+  running_code()  # the code version as this process starts (its modules are being imported now)
   args = parse_args(argv)
   if args.report_only:
     write_report(args.out)
     print(open(os.path.join(args.out, "report.md")).read())
     return 0
   timing = run(args)
+  if timing["_process"] != 0:
+    return 0
   if timing["_complete"]:
     print(open(os.path.join(args.out, "report.md")).read())
   else:
     print(f"stopped after --max-chunks {args.max_chunks}; rerun to resume", file=sys.stderr)
   return 0
+
+
+def main(argv=None) -> int:
+  """The command line; bad input ends in one line `python -m experiments.sweep: error: ...` and status 2."""
+  return _cli.guarded(_main, PROG, argv)
 
 
 if __name__ == "__main__":

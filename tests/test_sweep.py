@@ -2,11 +2,18 @@
 
 One tiny sweep shape (6 episodes in chunks of 4, T = 8, two controllers) run three ways in-process:
 uninterrupted, interrupted by --max-chunks and resumed; plus one subprocess on 4 forced host devices
-(chunks of 3, padded to 4, sharded). A shared persistent compilation cache makes the reruns cheap.
+(chunks of 3, padded to 4, sharded) and one real multi-process run (2 processes x 2 CPU devices, a local
+coordinator, Gloo collectives) of one controller on the same chunks. A shared persistent compilation cache
+makes the in-process reruns (corrupt chunks, stamps) cheap.
 """
 
+import hashlib
 import json
 import os
+import re
+import shlex
+import shutil
+import socket
 import subprocess
 import sys
 
@@ -15,8 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs import ibvs, sampling
-from experiments import sweep
+from envs import _mjx_import, ibvs, sampling
+from experiments import _provenance, sweep
 from qpjax import QpjaxError
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -31,6 +38,11 @@ def _args(out, cache, chunk=4, *extra):
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
+  """The session's persistent compilation cache (tests/conftest.py; QPJAX_TEST_CACHE keeps it across runs), so
+  that the sweep's subprocesses share it too; a folder of this module's own if there is none."""
+  d = jax.config.jax_compilation_cache_dir
+  if d:
+    return d
   d = tmp_path_factory.mktemp("xla_cache")
   try:  # the persistent cache is initialised once per process: point it here
     from jax._src import compilation_cache
@@ -106,29 +118,118 @@ def test_report(full_run):
   assert "| qp |" in md and "| inverse_jacobian |" in md
 
 
-def test_settings_mismatch_refused(full_run, cache):
+def _one_line_error(capsys, *names):
+  err = capsys.readouterr().err.strip().splitlines()
+  assert len(err) == 1 and err[0].startswith("python -m experiments.sweep: error: "), err
+  for n in names:
+    assert n in err[0], (n, err[0])
+  return err[0]
+
+
+def test_settings_mismatch_refused(full_run, cache, capsys):
+  capsys.readouterr()
+  assert sweep.main(_args(full_run, cache, 4, "--seed", "1")) == 2
+  _one_line_error(capsys, "other settings", "seed: 0 -> 1")
   with pytest.raises(QpjaxError, match="other settings"):
-    sweep.main(_args(full_run, cache, 4, "--seed", "1"))
+    sweep.run(sweep.parse_args(_args(full_run, cache, 4, "--seed", "1")))
 
 
-def test_sharded_4_devices_equals_1(full_run, cache, tmp_path):
-  """Chunks of 3 on 4 forced host devices (padded to 4, sharded) give the same per-episode results."""
-  out = tmp_path / "sharded"
-  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
-  code = ("import sys, jax; from experiments import sweep; sweep.main(sys.argv[1:]); "
-          "import json; assert json.load(open(sys.argv[sys.argv.index('--out') + 1] + '/timing.json'))"
-          "['_devices']['count'] == 4")
-  r = subprocess.run([sys.executable, "-c", code, *_args(out, cache, 3)], cwd=ROOT, env=env,
+def _clean_env(**extra):
+  env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_"))}
+  return dict(env, JAX_PLATFORMS="cpu", **extra)
+
+
+@pytest.fixture(scope="module")
+def sharded_run(tmp_path_factory, cache):
+  """Chunks of 3 on 4 forced host devices of one process (padded to 4, sharded)."""
+  out = tmp_path_factory.mktemp("sharded")
+  env = _clean_env(XLA_FLAGS="--xla_force_host_platform_device_count=4")
+  r = subprocess.run([sys.executable, "-m", "experiments.sweep", *_args(out, cache, 3)], cwd=ROOT, env=env,
                      capture_output=True, text=True, timeout=900)
   assert r.returncode == 0, r.stderr[-3000:]
-  assert len(os.listdir(out / "chunks" / "qp")) == 2
+  return out
+
+
+def test_sharded_4_devices_equals_1(full_run, sharded_run):
+  """Chunks of 3 on 4 forced host devices (padded to 4, sharded) give the same per-episode results."""
+  assert json.loads((sharded_run / "timing.json").read_text())["_devices"]["count"] == 4
+  assert len(os.listdir(sharded_run / "chunks" / "qp")) == 2
   for c in CTRLS.split(","):
-    a, b = _merged(full_run, c), _merged(out, c)
+    a, b = _merged(full_run, c), _merged(sharded_run, c)
     for k in a:
       if a[k].dtype.kind == "f":
         np.testing.assert_allclose(a[k], b[k], rtol=1e-9, atol=1e-9, err_msg=f"{c}: {k}")
       else:
         np.testing.assert_array_equal(a[k], b[k], err_msg=f"{c}: {k}")
+
+
+def _free_port() -> int:
+  with socket.socket() as s:
+    s.bind(("localhost", 0))
+    return s.getsockname()[1]
+
+
+DIST_CTRL = "inverse_jacobian"  # the cheapest program to compile; the machinery doesn't depend on the controller
+
+
+DISTRIBUTED = os.environ.get("QPJAX_TEST_DISTRIBUTED", "") not in ("", "0")
+
+
+@pytest.fixture(scope="module")
+def distributed_run(tmp_path_factory, cache):
+  """`--distributed` for real: 2 processes on localhost (a local coordinator, Gloo CPU collectives), each with 2
+  CPU devices (4 global devices), the same chunks of 3 as `sharded_run`. Process 0 gets the coordinator by
+  flags, process 1 by the JAX_* environment variables; process 1 gets its own --out, which must stay unused."""
+  out0, out1 = tmp_path_factory.mktemp("dist0"), tmp_path_factory.mktemp("dist1") / "unused"
+  port = _free_port()
+  base = ["--episodes", str(N_EP), "--chunk", "3", "--steps", str(STEPS), "--controllers", DIST_CTRL,
+          "--cache-dir", str(cache), "--compile-workers", "1", "--distributed"]
+  flags = dict(XLA_FLAGS="--xla_force_host_platform_device_count=2")
+  procs = [
+      subprocess.Popen([sys.executable, "-m", "experiments.sweep", *base, "--out", str(out0), "--coordinator",
+                        f"localhost:{port}", "--num-processes", "2", "--process-id", "0"],
+                       cwd=ROOT, env=_clean_env(**flags), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                       text=True),
+      subprocess.Popen([sys.executable, "-m", "experiments.sweep", *base, "--out", str(out1)], cwd=ROOT,
+                       env=_clean_env(**flags, JAX_COORDINATOR_ADDRESS=f"localhost:{port}",
+                                      JAX_NUM_PROCESSES="2", JAX_PROCESS_ID="1"),
+                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)]
+  res = []
+  try:
+    for p in procs:
+      o, e = p.communicate(timeout=900)
+      res.append((p.returncode, o, e))
+  finally:
+    for p in procs:
+      if p.poll() is None:
+        p.kill()
+  for i, (rc, o, e) in enumerate(res):
+    assert rc == 0, f"process {i}: {e[-3000:]}"
+  return out0, out1, res
+
+
+@pytest.mark.skipif(not DISTRIBUTED, reason="set QPJAX_TEST_DISTRIBUTED=1: two more compiles, 1-6 min on 2 cores")
+def test_distributed_two_processes_equal_one(distributed_run, sharded_run, full_run):
+  """The merged chunks of the 2-process run equal the 1-process run on the same 4-device layout bit for bit
+  (and the 1-device run within rounding, through test_sharded_4_devices_equals_1); only process 0 wrote."""
+  out0, out1, res = distributed_run
+  dev = json.loads((out0 / "timing.json").read_text())["_devices"]
+  assert dev["processes"] == 2 and dev["count"] == 4, dev
+  assert not out1.exists(), "process 1 wrote into its --out"
+  report = [line for line in res[0][1].splitlines() if not line.startswith("[Gloo] ")]  # Gloo's C++ lines
+  assert report[0] == "# Monte Carlo robustness sweep"
+  assert "Monte Carlo" not in res[1][1]  # process 1 prints no report
+  assert sorted(os.listdir(out0 / "chunks" / DIST_CTRL)) == ["chunk_00000.npz", "chunk_00001.npz"]
+  a, b = _merged(sharded_run, DIST_CTRL), _merged(out0, DIST_CTRL)
+  assert set(a) == set(b)
+  for k in a:
+    np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+  np.testing.assert_array_equal(b["index"], np.arange(N_EP))
+  c = _merged(full_run, DIST_CTRL)
+  for k in ("success", "converged", "conv_step", "limit_hits", "nonfinite", "fallbacks"):
+    np.testing.assert_array_equal(c[f"m_{k}"], b[f"m_{k}"], err_msg=k)
+  man = json.loads((out0 / "manifest.json").read_text())
+  assert set(man["chunks"]) == {f"{DIST_CTRL}/chunk_00000.npz", f"{DIST_CTRL}/chunk_00001.npz"}
 
 
 # ------------------------------------------------------------------------------------------- sampling
@@ -236,6 +337,278 @@ def test_sampling_blocking_limit(scene):
     sampling.make_config(block_min=0.8, block_max=0.5)
 
 
-def test_unknown_limits_model_refused(tmp_path):
+def test_unknown_limits_model_refused(tmp_path, capsys):
+  argv = ["--episodes", "2", "--controllers", "qp@bogus", "--out", str(tmp_path / "x"), "--cache-dir", ""]
   with pytest.raises(QpjaxError, match="limits model"):
-    sweep.main(["--episodes", "2", "--controllers", "qp@bogus", "--out", str(tmp_path / "x"), "--cache-dir", ""])
+    sweep.parse_args(argv)
+  assert sweep.main(argv) == 2
+  _one_line_error(capsys, "--controllers qp@bogus", "'bogus'")
+  assert not (tmp_path / "x").exists()
+
+
+# ------------------------------------------------------------------------------------------- bad input
+
+BAD_INPUT = [  # (argv, (words the one-line error must contain))
+    (["--set", "noise_max=abc"], ("--set noise_max=abc", "a number")),
+    (["--set", "bogus=1"], ("--set bogus", "unknown field", "noise_max")),
+    (["--set", "noise_max"], ("--set expects FIELD=VALUE",)),
+    (["--set", "n_candidates=2.5"], ("n_candidates", "an integer")),
+    (["--controllers", "nope"], ("--controllers nope", "'nope'", "inverse_jacobian")),
+    (["--controllers", "wln@lag"], ("--controllers wln@lag", "QP controller")),
+    (["--controllers", "qp@torque+torque80"], ("--controllers qp@torque+torque80", "at most one")),
+    (["--controllers", ","], ("--controllers", "no controller")),
+    (["--config", "/nonexistent/c.json"], ("--config /nonexistent/c.json", "cannot read")),
+    (["--episodes", "0"], ("--episodes must be >= 1",)),
+    (["--tol-px", "-1"], ("--tol-px",)),
+]
+
+
+@pytest.mark.parametrize("argv,words", BAD_INPUT, ids=[" ".join(a) for a, _ in BAD_INPUT])
+def test_bad_input_one_line(argv, words, capsys, tmp_path):
+  assert sweep.main([*argv, "--out", str(tmp_path / "o"), "--cache-dir", ""]) == 2
+  _one_line_error(capsys, *words)
+  assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("text,words", [
+    ("{not json", ("not valid JSON", "line 1")),
+    ("[1, 2]", ("expected a JSON object",)),
+    ('{"episodes": "abc"}', ("episodes must be an integer", "'abc'")),
+    ('{"bogus": 1}', ("unknown key", "bogus")),
+    ('{"float32": 1}', ("float32 must be true or false",)),
+    ('{"controllers": [1]}', ("controllers",)),
+    ('{"plant": "mjx"}', ("plant must be one of",)),
+    ('{"sampling": {"noise_max": "x"}}', ("sampling.noise_max must be a number",)),
+    ('{"sampling": {"bogus": 1}}', ("sampling.bogus", "unknown sampling field")),
+    ('{"sampling": 3}', ("sampling must be an object",)),
+])
+def test_bad_config_file_one_line(text, words, tmp_path, capsys):
+  p = tmp_path / "c.json"
+  p.write_text(text)
+  assert sweep.main(["--config", str(p), "--out", str(tmp_path / "o")]) == 2
+  _one_line_error(capsys, str(p), *words)
+
+
+def test_bad_value_in_run_one_line(tmp_path, capsys):
+  """Range checks of envs.sampling.make_config (run time, before any compile) end in one line too."""
+  assert sweep.main(["--set", "noise_max=-1", "--out", str(tmp_path / "o"), "--cache-dir", ""]) == 2
+  _one_line_error(capsys, "noise_max must be >= 0")
+
+
+def test_argparse_error_one_line(capsys):
+  with pytest.raises(SystemExit) as e:
+    sweep.main(["--plant", "mjx"])
+  assert e.value.code == 2
+  _one_line_error(capsys, "--plant", "'mjx'")
+  with pytest.raises(SystemExit):
+    sweep.main(["--episodes", "many"])
+  _one_line_error(capsys, "--episodes", "'many'")
+
+
+def test_report_only_without_chunks_one_line(tmp_path, capsys):
+  assert sweep.main(["--report-only", "--out", str(tmp_path / "none")]) == 2
+  _one_line_error(capsys, "no chunks to report")
+
+
+def test_command_line_quiet_and_one_line_error():
+  """The real command: nothing on stdout (no 'Failed to import warp' lines from MJX), one line on stderr."""
+  r = subprocess.run([sys.executable, "-m", "experiments.sweep", "--set", "noise_max=abc"], cwd=ROOT,
+                     env=_clean_env(), capture_output=True, text=True, timeout=300)
+  assert r.returncode == 2
+  assert r.stdout == ""
+  assert r.stderr.splitlines() == ["python -m experiments.sweep: error: --set noise_max=abc: noise_max must be "
+                                   "a number"], r.stderr
+
+
+def test_mjx_import_filter():
+  """Only the exact absent-Warp lines are dropped; a broken Warp or anything else still prints."""
+  text = ("Failed to import warp: No module named 'warp'\n"
+          "Failed to import mujoco_warp: No module named 'warp'\n"
+          "Failed to import mujoco_warp: No module named 'warp.config'\n"
+          "Failed to import warp: CUDA driver too old\n"
+          "something else\n")
+  assert _mjx_import.filter_expected(text) == "Failed to import warp: CUDA driver too old\nsomething else\n"
+
+
+# ------------------------------------------------------------------------------------------- report
+
+def _summary(**over):
+  base = dict(episodes=100, success=0.5, success_ci95=[0.4, 0.6], median_conv_time_s=1.0, converged=50,
+              crossing_episodes=3, worst_crossing_max_rad=0.004, nonfinite_episodes=0)
+  return {**base, **over}
+
+
+def test_verdict_sentences():
+  s = {"qp": _summary(success=0.9, success_ci95=[0.83, 0.94], crossing_episodes=0, worst_crossing_max_rad=0.0,
+                      median_conv_time_s=1.2, converged=90),
+       "wln": _summary(success=0.7, success_ci95=[0.6, 0.78], crossing_episodes=5, median_conv_time_s=0.8),
+       "gpm": _summary(success=0.7, success_ci95=[0.6, 0.78], crossing_episodes=5, median_conv_time_s=None,
+                       converged=0, nonfinite_episodes=2)}
+  v = sweep.verdict(s)
+  assert v[0].startswith("Highest success: qp, 0.900 [0.830, 0.940] (90 of 100 episodes")
+  assert "next: wln and gpm (tie), 0.700" in v[0] and v[0].endswith("the intervals separate.")
+  assert v[1].startswith("Fewest episodes crossing a true position limit: qp, 0 of 100")
+  assert "most: wln and gpm (tie), 5 of 100 (worst 4 mrad)" in v[1]
+  assert v[2].startswith("Fastest median convergence (converged episodes only): wln, 0.800 s over 50")
+  assert "slowest: qp, 1.200 s over 90" in v[2] and v[2].endswith("never converged: gpm.")
+  assert v[3] == "Non-finite values in gpm (2 episodes)."
+  s["wln"]["success_ci95"] = [0.6, 0.85]  # overlapping intervals
+  assert sweep.verdict(s)[0].endswith("overlap, so this ranking is not conclusive.")
+  one = sweep.verdict({"qp": _summary()})
+  assert one[0].startswith("Success: qp, 0.500") and one[3] == "No non-finite values in any episode."
+  tie = sweep.verdict({"a": _summary(median_conv_time_s=None), "b": _summary(median_conv_time_s=None)})
+  assert tie[0].startswith("Success (every controller the same): 0.500")
+  assert tie[2] == "No controller converged in any episode (convergence time undefined)."
+
+
+def test_report_head_and_provenance(full_run):
+  md = (full_run / "report.md").read_text().splitlines()
+  summary = json.loads((full_run / "summary.json").read_text())
+  assert md[0] == "# Monte Carlo robustness sweep" and md[2:6] == sweep.verdict(summary)
+  stamp = json.loads((full_run / "config.json").read_text())
+  version = _provenance.describe(stamp["code"])
+  assert f"Produced by `{stamp['command']}`" in md and any(version in line for line in md)
+  # the recorded command reproduces the stamp's settings
+  a = sweep.parse_args(shlex.split(stamp["command"])[3:])
+  for k in sweep.STAMP_KEYS:
+    assert getattr(a, k) == stamp[k], k
+  assert a.controllers == CTRLS
+  png = (full_run / "success_vs_latency.png").read_bytes()
+  assert b"Description" in png and b"experiments.sweep --episodes 6" in png and version.encode() in png
+
+
+# ------------------------------------------------------------------------------------------- stamps, checksums
+
+def test_code_version(tmp_path):
+  (tmp_path / "a").mkdir()
+  (tmp_path / "a" / "x.py").write_text("x = 1\n")
+  (tmp_path / "b.py").write_text("y = 2\n")
+  pats = ("a/*.py", "b.py")
+  h1 = _provenance.source_sha256(pats, str(tmp_path))
+  assert _provenance.source_files(pats, str(tmp_path)) == ["a/x.py", "b.py"]
+  (tmp_path / "a" / "x.py").write_text("x = 2\n")
+  assert _provenance.source_sha256(pats, str(tmp_path)) != h1
+  (tmp_path / "a" / "x.py").write_text("x = 1\n")
+  assert _provenance.source_sha256(pats, str(tmp_path)) == h1
+  (tmp_path / "a" / "new.py").write_text("")  # a new file counts
+  assert _provenance.source_sha256(pats, str(tmp_path)) != h1
+  code = _provenance.code_version(pats, str(tmp_path))
+  assert code["git"] is None and code["package"] and code["libraries"]["jax"] == jax.__version__
+  assert _provenance.describe(code) == f"{code['package']}+src:{code['source_sha256'][:12]}"
+  assert _provenance.describe(dict(code, git=dict(commit="ab" * 20, dirty=True))) == "abababababab+dirty"
+  here = _provenance.code_version(sweep.EPISODE_SOURCES)
+  assert "envs/sampling.py" in here["source_files"] and "qpjax/solver.py" in here["source_files"]
+  if os.path.isdir(os.path.join(ROOT, ".git")):
+    assert here["git"] is not None and len(here["git"]["commit"]) == 40
+
+
+def _copy(src, dst):
+  shutil.copytree(src, dst)
+  return dst
+
+
+def _edit_json(path, fn):
+  d = json.loads(path.read_text())
+  fn(d)
+  path.write_text(json.dumps(d))
+
+
+def test_code_stamp_refuses_other_sources(full_run, cache, tmp_path, capsys):
+  out = _copy(full_run, tmp_path / "other_code")
+  _edit_json(out / "config.json", lambda d: d["code"].update(source_sha256="0" * 64))
+  capsys.readouterr()
+  assert sweep.main(_args(out, cache)) == 2
+  _one_line_error(capsys, "other episode-defining code", "000000000000")
+  _edit_json(out / "config.json", lambda d: d.pop("code"))  # a stamp from before code versions
+  assert sweep.main(_args(out, cache)) == 2
+  _one_line_error(capsys, "no code version")
+
+
+def test_other_commit_same_sources_warns_and_resumes(full_run, cache, tmp_path, capsys):
+  out = _copy(full_run, tmp_path / "other_commit")
+  _edit_json(out / "config.json", lambda d: d["code"].update(git=dict(commit="0" * 40, dirty=False, changed=[])))
+  mtimes = {p: os.path.getmtime(p) for p in (out / "chunks").rglob("*.npz")}
+  capsys.readouterr()
+  assert sweep.main(_args(out, cache)) == 0
+  err = capsys.readouterr().err
+  assert "warning: resuming a run started at 000000000000" in err
+  assert {p: os.path.getmtime(p) for p in (out / "chunks").rglob("*.npz")} == mtimes  # nothing recomputed
+
+
+def test_corrupt_chunks_detected_and_recomputed(full_run, cache, tmp_path, capsys):
+  """The first 100 bytes of a chunk kept, a chunk missing from the manifest: --report-only leaves them out
+  with a warning (it used to crash with BadZipFile); a resumed run recomputes exactly them, with a warning,
+  and equals the uninterrupted run."""
+  out = _copy(full_run, tmp_path / "corrupt")
+  trunc = out / "chunks" / "qp" / "chunk_00001.npz"
+  trunc.write_bytes(trunc.read_bytes()[:100])
+  _edit_json(out / "manifest.json", lambda d: d["chunks"].pop("qp/chunk_00000.npz"))
+  untouched = {p: os.path.getmtime(p) for p in (out / "chunks" / "inverse_jacobian").glob("*.npz")}
+  capsys.readouterr()
+  assert sweep.main(["--report-only", "--out", str(out)]) == 0
+  err = capsys.readouterr().err
+  assert "chunk qp/chunk_00001.npz: checksum mismatch (truncated or corrupt: 100 bytes" in err
+  assert "chunk qp/chunk_00000.npz: not in the manifest" in err and "left out of the report" in err
+  summary = json.loads((out / "summary.json").read_text())
+  assert "qp" not in summary and summary["inverse_jacobian"]["episodes"] == N_EP
+  assert "Incomplete: some controllers have fewer than 6 episodes (none: qp)" in (out / "report.md").read_text()
+
+  assert sweep.main(_args(out, cache)) == 0
+  err = capsys.readouterr().err
+  assert "chunk qp/chunk_00001.npz: checksum mismatch" in err and "chunk qp/chunk_00000.npz: not in the manifest" in err
+  assert err.count("recomputing it") == 2, err
+  assert {p: os.path.getmtime(p) for p in untouched} == untouched
+  for c in CTRLS.split(","):
+    a, b = _merged(full_run, c), _merged(out, c)
+    for k in a:
+      np.testing.assert_array_equal(a[k], b[k], err_msg=f"{c}: {k}")
+  man = json.loads((out / "manifest.json").read_text())
+  assert len(man["chunks"]) == 4
+  for name, e in man["chunks"].items():
+    assert sweep.check_chunk(str(out), name, man, e["source_sha256"]) is None
+  assert json.loads((out / "summary.json").read_text())["qp"]["episodes"] == N_EP
+
+
+def test_check_chunk_reasons(full_run, tmp_path):
+  out = _copy(full_run / "chunks", tmp_path / "chunks").parent
+  man = json.loads((full_run / "manifest.json").read_text())
+  name = "qp/chunk_00000.npz"
+  src = man["chunks"][name]["source_sha256"]
+  assert sweep.check_chunk(str(out), name, man, src) is None
+  assert sweep.check_chunk(str(out), name, man, "0" * 64).startswith("made by other code")
+  assert sweep.check_chunk(str(out), "qp/chunk_00009.npz", man) == "missing"
+  assert sweep.check_chunk(str(out), name, None) is None  # no manifest: readable is enough
+  p = out / "chunks" / name
+  p.write_bytes(p.read_bytes()[:100])
+  assert sweep.check_chunk(str(out), name, None).startswith("unreadable (BadZipFile")
+  assert sweep.check_chunk(str(out), name, man).startswith("checksum mismatch")
+  data = bytearray((full_run / "chunks" / name).read_bytes())
+  data[-30] ^= 1  # same size, one bit flipped
+  p.write_bytes(bytes(data))
+  assert sweep.check_chunk(str(out), name, man).startswith("checksum mismatch")
+
+
+def test_manifest_matches_chunk_files(full_run):
+  man = json.loads((full_run / "manifest.json").read_text())
+  files = sorted(str(p.relative_to(full_run / "chunks")) for p in (full_run / "chunks").rglob("*.npz"))
+  assert sorted(man["chunks"]) == files
+  stamp = json.loads((full_run / "config.json").read_text())
+  for name, e in man["chunks"].items():
+    data = (full_run / "chunks" / name).read_bytes()
+    assert e["sha256"] == hashlib.sha256(data).hexdigest() and e["bytes"] == len(data)
+    assert e["source_sha256"] == stamp["code"]["source_sha256"]
+
+
+# ------------------------------------------------------------------------------------------- docs
+
+def test_every_figure_has_provenance():
+  """docs/figures.md names the command and the commit of every figure in docs/figures/."""
+  text = open(os.path.join(ROOT, "docs", "figures.md")).read()
+  rows = {line.split("|")[1].strip().strip("`"): line for line in text.splitlines() if line.startswith("| `")}
+  figs = sorted(f for f in os.listdir(os.path.join(ROOT, "docs", "figures")) if f.endswith(".png"))
+  missing = [f for f in figs if f not in rows]
+  assert not missing, f"docs/figures.md lacks {missing}"
+  for f in figs:
+    cols = [c.strip() for c in rows[f].split("|")[1:-1]]
+    assert "python -m experiments." in cols[1], f
+    assert re.fullmatch(r"`?[0-9a-f]{7,40}`?", cols[2]), (f, cols[2])
