@@ -3,7 +3,13 @@
 A small cube (default 5 cm, resting on the floor 0.65 m in front of the base) is watched by the
 eye-in-hand camera; the features are the pixel coordinates s = (u1, v1, u2, v2) of two diagonal corners
 of its top face (pinhole, f = 800 px, 640 x 480, principal point at the centre). The task for the
-controllers is A = L_s V J (4 x 7) and b = -lambda (s - s*) (`qpjax.servo.ibvs_task`).
+controllers is, with the scene's `interface` (SPEC section 5):
+
+* "image" (default): the composite image Jacobian A = L_s V J (4 x 7), b = -lambda (s - s*)
+  (`qpjax.servo.ibvs_task`);
+* "screw": the velocity-screw interface of the paper's introduction: the servoing loop computes the camera
+  screw v* = -lambda L_s^+ (s - s*) and the controller gets A = V J (6 x 7, camera frame), b = v*
+  (`qpjax.servo.ibvs_screw_task`).
 
 Everything taking `q` is jittable; `make_ibvs_scene`, `target_features` and `validate` check concrete
 inputs and raise `qpjax.QpjaxError` naming the field.
@@ -25,6 +31,7 @@ from qpjax.limits import JointLimits
 
 # A home pose looking straight down at the default cube from about 0.4 m (camera at x ~ 0.65 m).
 HOME_Q = (0.0, 0.4, 0.0, 1.5, 0.0, 1.24159265, 0.0)
+INTERFACES = ("image", "screw")
 
 
 @jax.tree_util.register_dataclass
@@ -39,6 +46,8 @@ class IbvsScene:
     f: () true focal length [px].
     lam: () default IBVS gain lambda [1/s].
     width, height: image size [px] (static).
+    interface: "image" (composite image Jacobian) or "screw" (camera velocity screw) (static; see the
+      module docstring).
   """
 
   robot: Robot
@@ -49,6 +58,7 @@ class IbvsScene:
   lam: jax.Array
   width: int = dataclasses.field(default=640, metadata=dict(static=True))
   height: int = dataclasses.field(default=480, metadata=dict(static=True))
+  interface: str = dataclasses.field(default="image", metadata=dict(static=True))
 
   @property
   def m(self) -> int:
@@ -72,7 +82,8 @@ def cube_corners(center, size) -> np.ndarray:
 
 
 def make_ibvs_scene(robot: Robot | None = None, *, cube_center=(0.65, 0.0, 0.025), cube_size=0.05,
-                    corners=(4, 7), f=800.0, width=640, height=480, lam=1.0) -> IbvsScene:
+                    corners=(4, 7), f=800.0, width=640, height=480, lam=1.0,
+                    interface: str = "image") -> IbvsScene:
   """Build the scene (host side).
 
   Args:
@@ -80,10 +91,13 @@ def make_ibvs_scene(robot: Robot | None = None, *, cube_center=(0.65, 0.0, 0.025
     cube_center: (3,) [m]; cube_size: edge [m] > 0.
     corners: indices into `cube_corners` of the tracked points (default: two diagonal top corners).
     f: focal length [px] > 0; width, height: image size [px]; lam: IBVS gain [1/s] > 0.
+    interface: one of `INTERFACES`: "image" (A = L_s V J) or "screw" (A = V J, b = -lam L_s^+ e).
 
   Raises:
-    QpjaxError: non-positive size, focal length, gain or image size; bad corner indices.
+    QpjaxError: non-positive size, focal length, gain or image size; bad corner indices; unknown interface.
   """
+  if interface not in INTERFACES:
+    raise QpjaxError(f"make_ibvs_scene: interface must be one of {INTERFACES}, got {interface!r}")
   robot = load_pa10() if robot is None else robot
   for name, val in (("cube_size", cube_size), ("f", f), ("lam", lam), ("width", width), ("height", height)):
     if not np.isfinite(val) or val <= 0:
@@ -96,7 +110,7 @@ def make_ibvs_scene(robot: Robot | None = None, *, cube_center=(0.65, 0.0, 0.025
   pts = cube_corners(cube_center, cube_size)[idx]
   return IbvsScene(robot=robot, corners=jnp.asarray(pts), cube_center=jnp.asarray(cube_center, float),
                    cube_size=jnp.asarray(float(cube_size)), f=jnp.asarray(float(f)), lam=jnp.asarray(float(lam)),
-                   width=int(width), height=int(height))
+                   width=int(width), height=int(height), interface=str(interface))
 
 
 def observe(scene: IbvsScene, q: jax.Array, f=None) -> Observation:
@@ -109,7 +123,8 @@ def observe(scene: IbvsScene, q: jax.Array, f=None) -> Observation:
 
 def task(scene: IbvsScene, obs: Observation, s_star: jax.Array, *, s=None, Z_est=None, f_est=None,
          lam=None) -> tuple[jax.Array, jax.Array]:
-  """IBVS task (A (m, n), b (m,)) for an observation (jittable; SPEC section 5).
+  """IBVS task (A, b) for an observation (jittable; SPEC section 5): A (m, n), b (m,) with the scene's
+  "image" interface, A (6, n), b (6,) (camera screw) with "screw".
 
   Args:
     scene: the scene.
@@ -121,7 +136,8 @@ def task(scene: IbvsScene, obs: Observation, s_star: jax.Array, *, s=None, Z_est
     lam: gain [1/s] (default scene.lam).
   """
   k = obs.kin
-  return servo.ibvs_task(obs.s if s is None else s, s_star, obs.Z if Z_est is None else Z_est,
+  fn = servo.ibvs_screw_task if scene.interface == "screw" else servo.ibvs_task
+  return fn(obs.s if s is None else s, s_star, obs.Z if Z_est is None else Z_est,
                          scene.f if f_est is None else f_est, k.jac, k.cam_rot, k.cam_pos, k.pos,
                          scene.lam if lam is None else lam)
 

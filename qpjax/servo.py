@@ -9,7 +9,9 @@ Pure JAX (no MuJoCo). Frames and conventions:
   camera frame, [m/s] and [rad/s].
 * Robot: geometric Jacobian J (6, n) of the flange point, rows linear then angular, world (base) frame.
 
-The IBVS task (paper eq. 37/38) is :math:`A = L_s V J` (m x n) and :math:`b = -\lambda (s - s^*)`.
+The IBVS task (paper eq. 37/38) is :math:`A = L_s V J` (m x n) and :math:`b = -\lambda (s - s^*)`
+(`ibvs_task`, the composite image Jacobian); through the velocity-screw interface it is
+:math:`A = V J` (6 x n) and :math:`b = -\lambda L_s^+ (s - s^*)` (`ibvs_screw_task`).
 
 References:
   L.-P. Ellekilde, P. Favrholdt, M. Paulin, H. G. Petersen, "Robust control for high-speed visual
@@ -144,6 +146,42 @@ def ibvs_task(s: jax.Array, s_star: jax.Array, Z: jax.Array, f, J: jax.Array, ca
   A = L @ V @ J
   b = -lam * (s - s_star)
   return A, b
+
+
+def camera_screw(s: jax.Array, s_star: jax.Array, Z: jax.Array, f, lam=1.0) -> jax.Array:
+  r"""Desired camera screw of IBVS, :math:`v^* = -\lambda L_s^+ (s - s^*)` (SPEC section 5, interface (b)).
+
+  The least-norm camera twist (6,) (camera frame, linear [m/s] then angular [rad/s]; the norm mixes the
+  two units, as the classical two-stage law does) whose image velocity is closest to
+  :math:`-\lambda (s - s^*)`; with k >= 3 points in general position L_s has full column rank and v* is
+  the least-squares twist.
+
+  Args:
+    s: (2k,) measured features [px]; s_star: (2k,) target features [px].
+    Z: (k,) depth estimates [m]; f: focal-length estimate [px]; lam: gain [1/s].
+  """
+  L = stacked_interaction(s.reshape(-1, 2), Z, f)
+  return -lam * (jnp.linalg.pinv(L) @ (s - s_star))
+
+
+def ibvs_screw_task(s: jax.Array, s_star: jax.Array, Z: jax.Array, f, J: jax.Array, cam_rot: jax.Array,
+                    cam_pos: jax.Array, ee_pos: jax.Array, lam=1.0) -> tuple[jax.Array, jax.Array]:
+  r"""IBVS through the velocity-screw interface (SPEC section 5 (b); the paper's section 1 and 2).
+
+  The servoing loop computes the desired camera screw :math:`v^* = -\lambda L_s^+ e` (`camera_screw`)
+  and hands it to the robot controller, whose task is then the 6 x n camera Jacobian:
+  :math:`A = V J`, :math:`b = v^*` (camera frame, `twist_transform`). Compared with the composite
+  image Jacobian of `ibvs_task` (A = L_s V J, 2k x n), the least-norm screw fixes all six camera
+  velocities, so a 7-joint arm keeps a single redundant degree of freedom (its self-motion) for the
+  avoidance mechanisms instead of 7 - 2k.
+
+  Args: as `ibvs_task`.
+
+  Returns:
+    A: (6, n) camera Jacobian [m/s, rad/s per rad/s]; b: (6,) desired camera twist.
+  """
+  V = twist_transform(cam_rot, cam_pos - ee_pos)
+  return V @ J, camera_screw(s, s_star, Z, f, lam)
 
 
 def pbvs_task(pos: jax.Array, rot: jax.Array, J: jax.Array, p_target: jax.Array, lam=1.0,

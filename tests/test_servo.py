@@ -136,3 +136,38 @@ def test_pbvs_robocatcher_on_pa10():
     q = step(q)[0]
   assert float(robocatcher.tracking_error(sc, q, 0.0)) < 0.5 * err0
   assert float(envs.kinematics(sc.robot, q).rot[2, 2]) < -0.99  # approach axis down
+
+
+def test_ibvs_screw_task():
+  """Screw interface (SPEC section 5 (b)): the least-norm camera screw realises -lam e in the image; its joint
+  solution is also an exact solution of the composite image task; envs.ibvs.task dispatches on the scene."""
+  from envs import ibvs
+  from envs.robots import Kinematics
+  rng = np.random.default_rng(3)
+  R = jnp.asarray(Rotation.random(random_state=3).as_matrix())
+  cam_pos, ee_pos = jnp.asarray(rng.normal(size=3)), jnp.asarray(rng.normal(size=3))
+  J = jnp.asarray(rng.normal(size=(6, 7)))
+  s = jnp.array([40.0, -25.0, -60.0, 80.0])
+  s_star = jnp.array([10.0, 5.0, -30.0, 20.0])
+  Z = jnp.array([0.5, 0.6])
+  A, b = servo.ibvs_screw_task(s, s_star, Z, F, J, R, cam_pos, ee_pos, lam=2.0)
+  assert A.shape == (6, 7) and b.shape == (6,)
+  L = servo.stacked_interaction(s.reshape(-1, 2), Z, F)
+  np.testing.assert_allclose(L @ b, -2.0 * (s - s_star), rtol=1e-10, atol=1e-8)
+  np.testing.assert_allclose(A, servo.twist_transform(R, cam_pos - ee_pos) @ J, atol=1e-12)
+  np.testing.assert_allclose(b, servo.camera_screw(s, s_star, Z, F, 2.0), atol=1e-12)
+  qd = jnp.linalg.pinv(A) @ b
+  Ai, bi = servo.ibvs_task(s, s_star, Z, F, J, R, cam_pos, ee_pos, lam=2.0)
+  np.testing.assert_allclose(Ai @ qd, bi, rtol=1e-9, atol=1e-7)
+  # least norm among all screws with that image velocity: orthogonal to the null space of L
+  N = np.linalg.svd(np.asarray(L))[2][4:]
+  np.testing.assert_allclose(N @ np.asarray(b), 0.0, atol=1e-9)
+  obs = ibvs.Observation(s=s, Z=Z, kin=Kinematics(pos=ee_pos, rot=R, jac=J, cam_pos=cam_pos, cam_rot=R))
+  for interface, (A_want, b_want) in (("image", (Ai, bi)), ("screw", (A, b))):
+    sc = ibvs.make_ibvs_scene(f=F, lam=2.0, interface=interface)
+    A_got, b_got = ibvs.task(sc, obs, s_star)
+    np.testing.assert_allclose(A_got, A_want, atol=1e-12)
+    np.testing.assert_allclose(b_got, b_want, atol=1e-12)
+  assert ibvs.make_ibvs_scene().interface == "image"
+  with pytest.raises(ValueError, match="interface"):
+    ibvs.make_ibvs_scene(interface="joint")
