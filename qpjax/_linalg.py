@@ -37,31 +37,56 @@ def rows(k, like):
   return jnp.arange(k).reshape((k,) + (1,) * (jnp.ndim(like) - 1))
 
 
+def _fold(op, x):
+  """op over the leading axis, unrolled (pairwise): (k, *bs) -> bs. Elementwise operations
+  only: XLA fuses them into their consumers, where a reduce (and a multiply-reduce, which
+  the CPU backend hands to a library kernel with a large fixed cost: measured 80 us per
+  call on a (7, 7, 256) operand) would be a kernel of its own."""
+  xs = [x[i] for i in range(x.shape[0])]
+  while len(xs) > 1:
+    xs = [op(xs[i], xs[i + 1]) if i + 1 < len(xs) else xs[i] for i in range(0, len(xs), 2)]
+  return xs[0]
+
+
 def vsum(x):
   """Sum over the leading (vector) axis: (k, *bs) -> bs."""
-  return jnp.sum(x, axis=0)
+  return _fold(jnp.add, x)
 
 
 def vany(x):
-  return jnp.any(x, axis=0)
+  return _fold(jnp.logical_or, x)
+
+
+def vall(x):
+  return _fold(jnp.logical_and, x)
 
 
 def vmin(x):
-  return jnp.min(x, axis=0)
+  return _fold(jnp.minimum, x)
 
 
 def vmax(x):
-  return jnp.max(x, axis=0)
+  return _fold(jnp.maximum, x)
 
 
 def dot(u, v):
   """u^T v over the leading axis."""
-  return jnp.sum(u * v, axis=0)
+  return vsum(u * v)
+
+
+def matvec(M, x):
+  """M x for M (k, l, *bs), x (l, *bs): (k, *bs)."""
+  return jnp.stack([vsum(M[i] * x) for i in range(M.shape[0])])
+
+
+def rmatvec(M, y):
+  """M^T y for M (k, l, *bs), y (k, *bs): (l, *bs)."""
+  return vsum(M * y[:, None])
 
 
 def symv(H, x):
   """H x for H (k, k, *bs)."""
-  return jnp.sum(H * x[None], axis=1)
+  return rmatvec(H, x)
 
 
 def diag(H):
@@ -71,11 +96,16 @@ def diag(H):
 
 def first_max(scores, valid):
   """One-hot (k, *bs) mask of the first maximiser of `scores` among the `valid` entries
-  (all False when none is valid): ``argmax(where(valid, scores, -inf))`` as a mask."""
+  (all False when none is valid): ``argmax(where(valid, scores, -inf))`` as a mask, by an
+  unrolled chain of comparisons (elementwise)."""
   k = scores.shape[0]
-  s = jnp.where(valid, scores, -jnp.inf)
-  idx = jnp.argmax(s, axis=0)
-  return (rows(k, s) == idx[None]) & vany(valid)[None]
+  best = jnp.full(scores.shape[1:], -jnp.inf, scores.dtype)
+  idx = jnp.full(scores.shape[1:], -1, jnp.int32)
+  for i in range(k):
+    take = valid[i] & (scores[i] > best)
+    best = jnp.where(take, scores[i], best)
+    idx = jnp.where(take, i, idx)
+  return rows(k, scores) == idx[None]
 
 
 def chol_factor(G, barriers=True):
@@ -115,7 +145,7 @@ def chol_solve(factor, r, barriers=True):
   for i in reversed(range(k)):
     t = z[i]
     if i < k - 1:
-      t = t - jnp.sum(cols[i][1:] * jnp.stack(y[i + 1:]), axis=0)
+      t = t - vsum(cols[i][1:] * jnp.stack(y[i + 1:]))
     y[i] = t * inv[i]
   return jnp.stack(y)
 
@@ -147,7 +177,7 @@ def masked_spd_solve(H, mu, fixed, rhs, xb, barriers=True):
     # masked matrix is safely positive definite: its free block has eigenvalues >= mu >=
     # 1e-12 against a unit diagonal, far above Cholesky's backward error n^2 eps ~ 1e-14;
     # float32 keeps the unrolled factor, whose pivots are floored.
-    L = jnp.linalg.cholesky(M)
+    L = jax.lax.linalg.cholesky(M, symmetrize_input=False)
     return jax.lax.linalg.triangular_solve(L, jax.lax.linalg.triangular_solve(
         L, r[:, None], left_side=True, lower=True), left_side=True, lower=True,
         transpose_a=True)[:, 0]

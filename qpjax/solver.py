@@ -151,34 +151,35 @@ def _problem(A, b, lo, hi, w, eps, damping, barriers=True) -> _Problem:
   """Scale a sanitised problem (batch-trailing arrays) into a `_Problem`."""
   m, n = A.shape[:2]
   dt = A.dtype
+  bar = lambda tree: la.barrier(tree, barriers and lo.ndim > 1)
   Aw = A * w[:, None]
   bw = b * w
-  nrm2 = jnp.sum(Aw * Aw, axis=0)
+  nrm2 = la.vsum(Aw * Aw)
   d = jnp.where(nrm2 > 0, jnp.sqrt(nrm2), 1.0)
   inv = 1.0 / d
-  Ah = Aw * inv[None]
+  Ah, bw, d, inv, nrm2 = bar((Aw * inv[None], bw, d, inv, nrm2))  # computed once, not per use
   fro2 = la.vsum(nrm2)
   mean2 = jnp.maximum(fro2 / n, jnp.finfo(dt).tiny)
   big = jnp.asarray(1.0 / jnp.finfo(dt).eps, dt)
   gamma = jnp.minimum(CENTRE_WEIGHT[jnp.dtype(dt).name] * la.bcast(mean2, inv) * inv * inv, big)
   damp = jnp.minimum(la.bcast(damping * fro2, inv) * inv * inv, big)
   eye = la.rows(n, Ah[0, :, None]) == jnp.arange(n).reshape((1, n) + (1,) * (Ah.ndim - 2))
-  H = jnp.sum(Ah[:, :, None] * Ah[:, None, :], axis=0) + jnp.where(eye, damp[:, None], 0.0)
-  c = -jnp.sum(Ah * bw[:, None], axis=0)
-  Ah, H, c = la.barrier((Ah, H, c), barriers)
+  H = la.vsum(Ah[:, :, None] * Ah[:, None, :]) + jnp.where(eye, damp[:, None], 0.0)
+  c = -la.rmatvec(Ah, bw)
+  H, c = bar((H, c))
   return _Problem(Ah, bw, d, H, c, eps, damping * fro2, damp, gamma, d * lo, d * hi, lo == hi)
 
 
 def _residual_z(p: _Problem, z):
   """r = A z - b (m, *bs)."""
-  return jnp.sum(p.A * z[None], axis=1) - p.b
+  return la.matvec(p.A, z) - p.b
 
 
 def _grad(p: _Problem, z, r):
   """g = A^T r + damp z, the gradient of f at z given its residual r = A z - b. Computed
   from the residual, its rounding error is eps ||A|| ||r|| (not eps ||A|| ||b||), which
   keeps the components that a tiny eps amplifies small as the iteration converges."""
-  return jnp.sum(p.A * r[:, None], axis=0) + p.damp * z
+  return la.rmatvec(p.A, r) + p.damp * z
 
 
 def _face_solve(p: _Problem, mu, zbar, fixed, zb, zref, gref, barriers=True):
@@ -260,20 +261,25 @@ def _tests(p: _Problem, tol: _Tol, z, F, r, zbar, wl, wu, tl, tu):
   return opt, opt & done
 
 
-def _step(p: _Problem, tol: _Tol, s: _State) -> _State:
+def _step(p: _Problem, tol: _Tol, s: _State, run) -> _State:
   """One iteration, one face solve: a proximal refinement (centre <- z, same working set)
   when z solves the proximal model but not the problem; else a primal-dual active-set step
-  while s.it < PDAS_ITERS, then dual active-set steps (see the module docstring)."""
+  while s.it < PDAS_ITERS, then dual active-set steps (see the module docstring). A
+  problem with run = False keeps its state exactly (a batch runs until its last problem
+  is done)."""
   w = jnp.where
   e = lambda v: la.bcast(v, s.z)  # a per-problem scalar against a vector
+  # Materialisation points for a batch; one problem is better served by XLA's own fusion
+  # (its duplicated work is a few (n,) vector operations; fewer kernels).
+  bar = lambda tree: la.barrier(tree, s.z.ndim > 1)
   lam, droppable, neg, vlo, vhi = _kkt(p, tol, s.z, s.F, s.wl, s.wu)
   vv = vlo | vhi
   viol = w(vlo, p.lo - s.z, w(vhi, s.z - p.hi, 0.0))
   has_tgt = la.vany(s.tl | s.tu)
   has_neg = la.vany(neg)
-  refine = s.opt
-  pdas = ~refine & (s.it < PDAS_ITERS)
-  dual = ~refine & ~pdas
+  refine = run & s.opt
+  pdas = run & ~s.opt & (s.it < PDAS_ITERS)
+  dual = run & ~s.opt & ~pdas
   mode_tgt = dual & (has_tgt | ~has_neg)
   mode_drop = dual & ~has_tgt & has_neg
   pick = la.first_max(viol, vv)
@@ -288,58 +294,58 @@ def _step(p: _Problem, tol: _Tol, s: _State) -> _State:
   fl = w(e(pdas), pl, (s.wl & keep) | tl)
   fu = w(e(pdas), pu, (s.wu & keep) | tu)
   zbar = w(e(refine), s.z, s.zbar)
-  lam, droppable, tl, tu, fl, fu, mode_tgt, zbar = la.barrier(
+  lam, droppable, tl, tu, fl, fu, mode_tgt, zbar = bar(
       (lam, droppable, tl, tu, fl, fu, mode_tgt, zbar))
   g = s.F - e(p.eps) * (s.z - s.zbar)  # the gradient of f at z
-  z_new = la.barrier(_face_solve(p, jnp.broadcast_to(e(p.eps), s.z.shape), zbar, fl | fu,
+  z_new = bar(_face_solve(p, jnp.broadcast_to(e(p.eps), s.z.shape), zbar, fl | fu,
                                  w(fl, p.lo, p.hi), s.z, g))
   r_new = _residual_z(p, z_new)
-  F_new = la.barrier(_grad(p, z_new, r_new) + e(p.eps) * (z_new - zbar))
+  F_new = bar(_grad(p, z_new, r_new) + e(p.eps) * (z_new - zbar))
 
   # Ratio test on the multipliers of the working set along the Newton path (dual steps).
   lam_new = w(s.wl, F_new, w(s.wu, -F_new, 0.0))
   lam_cur = jnp.maximum(lam, 0.0)
   blocks = droppable & (lam_new < 0.0) & e(mode_tgt)
   ratio = w(blocks, lam_cur / w(blocks, lam_cur - lam_new, 1.0), jnp.inf)
-  t = jnp.minimum(la.vmin(ratio), 1.0)
+  t = jnp.where(run, jnp.minimum(la.vmin(ratio), 1.0), 0.0)
   partial = mode_tgt & (t < 1.0)
-  full = ~partial
+  full = run & ~partial
   blocker = la.first_max(-ratio, blocks)
-  t, partial, full, blocker = la.barrier((t, partial, full, blocker))
+  t, partial, full, blocker = bar((t, partial, full, blocker))
   z = w(e(full), z_new, s.z + e(t) * (z_new - s.z))
   F = w(e(full), F_new, s.F + e(t) * (F_new - s.F))
   r = w(la.bcast(full, s.r), r_new, s.r + la.bcast(t, s.r) * (r_new - s.r))
   nb = ~(blocker & e(partial))
   wl = w(e(full), fl, s.wl & nb)
   wu = w(e(full), fu, s.wu & nb)
-  tl = tl & ~e(full)
-  tu = tu & ~e(full)
-  z, F, r, wl, wu, tl, tu = la.barrier((z, F, r, wl, wu, tl, tu))
+  tl = w(e(run), tl & ~e(full), s.tl)
+  tu = w(e(run), tu & ~e(full), s.tu)
+  z, F, r, wl, wu, tl, tu = bar((z, F, r, wl, wu, tl, tu))
   opt, conv = _tests(p, tol, z, F, r, zbar, wl, wu, tl, tu)
-  return _State(z, F, r, zbar, wl, wu, tl, tu, s.it + 1, opt, conv)
+  return _State(z, F, r, zbar, wl, wu, tl, tu, s.it + run.astype(jnp.int32), opt, conv)
 
 
-def _iterate_impl(A, b, lo, hi, w, eps, damping, al, au, iters):
-  """The iteration for sanitised problems in batch-trailing layout: returns the centre
-  of the last face solve (n, *bs), the working set (n, *bs) x 2, the iteration count and
-  the converged flag (bs). Runs under stop_gradient: it only decides the face and the
-  centre (see `_final`). The loop stops when every problem is converged; a converged
-  problem is frozen (its state is a fixed point of the iteration anyway)."""
+def _init(A, b, lo, hi, w, eps, damping, al, au, warm: bool = True):
+  """The scaled problem, its tolerances and the initial state (batch-trailing layout):
+  the proximal centre and the first iterate (static `warm`: al, au may be non-empty)."""
   n = A.shape[1]
   dt = A.dtype
   p = _problem(A, b, lo, hi, w, eps, damping)
   e = lambda v: la.bcast(v, p.lo)
   # The proximal centre: Euclidean least-norm least squares (box ignored, lo == hi fixed).
   zero = jnp.zeros_like(p.lo)
-  zc = la.barrier(_face_solve(p, p.gamma, zero, p.eq, p.lo, zero, p.c))
+  bar = lambda tree: la.barrier(tree, p.lo.ndim > 1)
+  zc = bar(_face_solve(p, p.gamma, zero, p.eq, p.lo, zero, p.c))
   wl0 = p.eq | (al & jnp.isfinite(lo))
   wu0 = ~wl0 & au & jnp.isfinite(hi)
   # Cold start: the centre itself is the first iterate (the unconstrained minimiser up to
   # the tiny Tikhonov term); a warm start solves on the given working set.
-  gc = _grad(p, zc, _residual_z(p, zc))
-  z0 = _face_solve(p, jnp.broadcast_to(e(p.eps), p.lo.shape), zc, wl0 | wu0,
-                   jnp.where(wl0, p.lo, p.hi), zc, gc)
-  z0 = la.barrier(jnp.where(e(la.vany((wl0 | wu0) & ~p.eq)), z0, zc))
+  z0 = zc
+  if warm:
+    gc = _grad(p, zc, _residual_z(p, zc))
+    z0 = _face_solve(p, jnp.broadcast_to(e(p.eps), p.lo.shape), zc, wl0 | wu0,
+                     jnp.where(wl0, p.lo, p.hi), zc, gc)
+    z0 = bar(jnp.where(e(la.vany((wl0 | wu0) & ~p.eq)), z0, zc))
   # The centre inside the box: bounded distance to the answer, so a bounded proximal bias
   # even when the least-squares point is far out (ill conditioning, float32).
   zc = jnp.clip(zc, p.lo, p.hi)
@@ -359,18 +365,25 @@ def _iterate_impl(A, b, lo, hi, w, eps, damping, al, au, iters):
   bnorm = jnp.sqrt(la.dot(p.b, p.b))
   zbox = jnp.maximum(jnp.maximum(fin(p.lo), fin(p.hi)), jnp.where(unb, fin(z0), 0.0))
   dtol = TOL_FACTOR * meps * (e(sig * (sig * zscale + bnorm)) + p.damp * zbox)
-  tol = _Tol(TOL_FACTOR * meps * scale, dtol, jnp.asarray(TOL_GAP[jnp.dtype(dt).name], dt))
+  tol = _Tol(TOL_FACTOR * meps * scale, dtol, jnp.full(scale.shape, TOL_GAP[jnp.dtype(dt).name], dt))
   fz = jnp.zeros_like(wl0)
   opt, conv = _tests(p, tol, z0, F0, r0, zc, wl0, wu0, fz, fz)
   s = _State(z0, F0, r0, zc, wl0, wu0, fz, fz, jnp.zeros(opt.shape, jnp.int32), opt, conv)
+  return p, tol, s
 
-  def body(s):
-    new = _step(p, tol, s)
-    run = ~s.conv & (s.it < iters)
-    return jax.tree.map(lambda a, b_: jnp.where(la.bcast(run, a), a, b_), new, s)
 
-  s = jax.lax.while_loop(lambda s: jnp.any(~s.conv & (s.it < iters)), body, s)
-  return _output(p, lo, hi, s)
+def _run(p: _Problem, tol: _Tol, s: _State, iters: int) -> _State:
+  """Iterate until every problem is converged or has run `iters` iterations."""
+  todo = lambda s: ~s.conv & (s.it < iters)
+  return jax.lax.while_loop(lambda s: jnp.any(todo(s)), lambda s: _step(p, tol, s, todo(s)), s)
+
+
+def _iterate_impl(A, b, lo, hi, w, eps, damping, al, au, x0, iters, warm):
+  """The solve in batch-trailing layout (`_Out`). Not differentiated: it decides the face
+  and the centre (see `_final`)."""
+  A, b, lo, hi, w, x0, bad = _sanitize(A, b, lo, hi, w, x0)
+  p, tol, s = _init(A, b, lo, hi, w, eps, damping, al, au, warm)
+  return _output(p, lo, hi, _run(p, tol, s, iters), x0, bad)
 
 
 class _Out(NamedTuple):
@@ -383,12 +396,15 @@ class _Out(NamedTuple):
   objective: jax.Array  # () f(x)
   exact: jax.Array  # () bool, ||W(Ax - b)|| <= rtol ||W b||
   zbar: jax.Array  # (n) centre of the last face solve (for the derivative)
+  bad: jax.Array  # () bool, non-finite input: x is the fallback, the box point nearest x0
 
 
-def _output(p: _Problem, lo, hi, s: _State) -> _Out:
-  """The answer x = z / D (bound values exact) and its diagnostics, from the final state."""
+def _output(p: _Problem, lo, hi, s: _State, x0, bad) -> _Out:
+  """The answer x = z / D (bound values exact) and its diagnostics, from the final state;
+  for a non-finite input the fallback, the box point nearest to x0."""
   w = jnp.where
   x = w(s.wl, lo, w(s.wu, hi, jnp.clip(s.z / p.d, lo, hi)))
+  x = _finite_or_zero(w(la.bcast(bad, x), jnp.clip(x0, lo, hi), x))
   z = p.d * x
   r = _residual_z(p, z)
   g = _grad(p, z, r)  # the gradient of f in scaled variables
@@ -398,7 +414,10 @@ def _output(p: _Problem, lo, hi, s: _State) -> _Out:
   objective = 0.5 * rr + 0.5 * p.delta * la.dot(x, x)
   rtol = 1e-4 if p.A.dtype == jnp.float64 else 1e-3
   exact = rr <= (rtol * rtol) * jnp.maximum(la.dot(p.b, p.b), jnp.finfo(p.A.dtype).tiny)
-  return _Out(x, s.wl, s.wu, s.it, s.conv, residual, objective, exact, s.zbar)
+  at_lo = w(la.bcast(bad, x), x <= lo, s.wl)
+  at_hi = w(la.bcast(bad, x), (x >= hi) & ~at_lo, s.wu)
+  return _Out(x, at_lo, at_hi, s.it, s.conv & ~bad, w(bad, jnp.inf, residual),
+              w(bad, jnp.inf, objective), exact & ~bad, s.zbar, bad)
 
 
 def _to_trailing(v):
@@ -410,31 +429,77 @@ def _to_leading(v):
   return jnp.moveaxis(v, -1, 0)
 
 
+# Batches run in stages: every problem for STAGES[0] iterations, then only the problems not
+# yet converged, gathered into a batch of 1/STAGES[k][1] of the size, up to STAGES[k][0]
+# iterations, and so on (a stage whose problems do not fit runs on the whole batch). The
+# cost follows the mean iteration count instead of the slowest problem's.
+STAGES = ((4, 1), (8, 2), (16, 8), (None, 32))
+_MIN_STAGED = 2048  # smaller batches run in one stage
+
+
+def _chunked(f, args, chunk):
+  """f on batch-leading args, in the batch-trailing layout, `chunk` problems at a time
+  (`lax.map`, one after the other: an iteration's intermediates stay in cache, and each
+  chunk stops when its own problems are converged), or all at once (chunk = None)."""
+  size = jax.tree.leaves(args)[0].shape[0]
+  run = lambda a: jax.tree.map(_to_leading, f(*jax.tree.map(_to_trailing, a)))
+  nc = 1 if chunk is None else -(-size // chunk)
+  if nc <= 1:
+    return run(args)
+  pad = nc * chunk - size
+  a = jax.tree.map(lambda v: jnp.pad(v, [(0, pad)] + [(0, 0)] * (v.ndim - 1), mode="edge")
+                   .reshape((nc, chunk) + v.shape[1:]), args)
+  o = jax.lax.map(run, a)
+  return jax.tree.map(lambda v: v.reshape((nc * chunk,) + v.shape[2:])[:size], o)
+
+
+def _staged(args, iters: int, chunk, warm: bool):
+  """The batched solve (batch-leading args) in `STAGES`."""
+  size = args[0].shape[0]
+  prob = lambda a: _problem(*a[:7])
+  stages = STAGES if size >= _MIN_STAGED else ((None, 1),)
+  first = min(iters, stages[0][0] or iters)
+
+  def stage1(A, b, lo, hi, w, eps, damping, al, au, x0):
+    A, b, lo, hi, w, x0, bad = _sanitize(A, b, lo, hi, w, x0)
+    p, tol, s0 = _init(A, b, lo, hi, w, eps, damping, al, au, warm)
+    return (A, b, lo, hi, w, eps, damping, x0, bad), tol, _run(p, tol, s0, first)
+
+  clean, tol, s = _chunked(stage1, tuple(args), chunk)
+  for cap_it, frac in stages[1:]:
+    k = min(iters, cap_it or iters)
+    cap = -(-size // frac)
+
+    def part(tol, s, k=k, cap=cap):
+      todo = ~s.conv & (s.it < iters)
+      idx = jnp.nonzero(todo, size=cap, fill_value=size)[0]
+      take = lambda v: jnp.take(v, idx, axis=0, mode="clip")
+      sub = jax.tree.map(take, (clean, tol, s))
+      s_sub = _chunked(lambda a, t, s0: _run(prob(a), t, s0, k), sub, chunk)
+      return jax.tree.map(lambda v, u: v.at[idx].set(u, mode="drop"), s, s_sub)
+
+    def whole(tol, s, k=k):
+      return _chunked(lambda a, t, s0: _run(prob(a), t, s0, k), (clean, tol, s), chunk)
+
+    count = jnp.sum(~s.conv & (s.it < iters))
+    s = jax.lax.cond(count <= cap, part, whole, tol, s)
+  return _chunked(lambda a, s0: _output(prob(a), a[2], a[3], s0, a[7], a[8]), (clean, s), chunk)
+
+
 @functools.lru_cache(maxsize=None)
-def _iterate(iters: int):
+def _iterate(iters: int, warm: bool):
   """`_iterate_impl` for one problem, with a vmap rule that runs a batch in the
-  batch-trailing layout: on the CPU in chunks of `_CHUNK` problems one after the other
-  (`lax.map`), so that an iteration's intermediates stay in cache and each chunk stops as
-  soon as its own problems are converged; elsewhere the whole batch at once."""
-  impl = functools.partial(_iterate_impl, iters=iters)
+  batch-trailing layout, in `STAGES`; on the CPU in chunks of `_CHUNK` problems."""
+  impl = functools.partial(_iterate_impl, iters=iters, warm=warm)
   f = jax.custom_batching.custom_vmap(impl)
 
   @f.def_vmap
   def _rule(axis_size, in_batched, *args):
     args = [a if bt else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
             for a, bt in zip(args, in_batched)]
-    flat = lambda *a: jax.tree.map(_to_leading, impl(*[_to_trailing(v) for v in a]))
-    nc = -(-axis_size // _CHUNK)
-    if nc <= 1:
-      out = flat(*args)
-    else:
-      def chunked(*a):
-        pad = nc * _CHUNK - axis_size
-        a = [jnp.pad(v, [(0, pad)] + [(0, 0)] * (v.ndim - 1), mode="edge").reshape(
-            (nc, _CHUNK) + v.shape[1:]) for v in a]
-        o = jax.lax.map(lambda c: flat(*c), a)
-        return jax.tree.map(lambda v: v.reshape((nc * _CHUNK,) + v.shape[2:])[:axis_size], o)
-      out = jax.lax.platform_dependent(*args, cpu=chunked, default=flat)
+    out = jax.lax.platform_dependent(
+        *args, cpu=lambda *a: _staged(a, iters, _CHUNK, warm),
+        default=lambda *a: _staged(a, iters, None, warm))
     return out, jax.tree.map(lambda _: True, out)
 
   return f
@@ -453,17 +518,20 @@ def _final(A, b, lo, hi, w, eps, damping, zbar, at_lo, at_hi, x_loop):
   return jnp.where(at_lo, lo, jnp.where(at_hi, hi, jnp.clip(x, lo, hi)))
 
 
-def _sanitize(A, b, lo, hi, weights, x0):
-  finite = jnp.all(jnp.isfinite(A)) & jnp.all(jnp.isfinite(b)) & jnp.all(jnp.isfinite(weights))
-  finite = finite & ~jnp.any(jnp.isnan(lo)) & ~jnp.any(jnp.isnan(hi))
+def _sanitize(A, b, lo, hi, w, x0):
+  """Non-finite input replaced (batch-trailing layout; bs = () for one problem): returns
+  the arrays to solve with and the flag `bad` (bs) of a non-finite A, b, w or a NaN bound.
+  An infinite bound is a missing bound; an inverted box is taken as the single point lo."""
+  finite = la.vall(la.vall(jnp.isfinite(A))) & la.vall(jnp.isfinite(b)) & la.vall(jnp.isfinite(w))
+  finite = finite & ~la.vany(jnp.isnan(lo)) & ~la.vany(jnp.isnan(hi))
   lo = jnp.where(jnp.isnan(lo), -jnp.inf, lo)
   hi = jnp.where(jnp.isnan(hi), jnp.inf, hi)
-  hi = jnp.maximum(hi, lo)  # an inverted box is taken as the single point lo
-  A = jnp.where(finite, A, 0.0)
-  b = jnp.where(finite, b, 0.0)
-  weights = jnp.where(finite, weights, 1.0)
+  hi = jnp.maximum(hi, lo)
+  A = jnp.where(la.bcast(finite, A), A, 0.0)
+  b = jnp.where(la.bcast(finite, b), b, 0.0)
+  w = jnp.where(la.bcast(finite, w), w, 1.0)
   x0 = jnp.where(jnp.isfinite(x0), x0, 0.0)
-  return A, b, lo, hi, weights, x0, ~finite
+  return A, b, lo, hi, w, x0, ~finite
 
 
 def _finite_or_zero(x):
@@ -545,24 +613,18 @@ def solve_box_lsq(A, b, lo, hi, weights=None, eps=DEFAULT_EPS, iters: int = DEFA
   else:
     al = jnp.broadcast_to(jnp.asarray(active0[0], bool), (n,))
     au = jnp.broadcast_to(jnp.asarray(active0[1], bool), (n,))
-  A, b, lo, hi, w, x0, bad = _sanitize(A, b, lo, hi, w, x0)
-  o = _solve(A, b, lo, hi, w, eps, damping, al, au, int(iters))
-  fallback = _finite_or_zero(jnp.clip(x0, lo, hi))
-  x = jnp.where(bad, fallback, _finite_or_zero(o.x))
-  at_lo = jnp.where(bad, x <= lo, o.at_lo)
-  at_hi = jnp.where(bad, (x >= hi) & ~at_lo, o.at_hi)
-  info = SolveInfo(residual=jnp.where(bad, jnp.inf, o.residual),
-                   objective=jnp.where(bad, jnp.inf, o.objective),
-                   at_lower=at_lo, at_upper=at_hi, exact=o.exact & ~bad,
-                   iterations=o.it, nonfinite=bad, converged=o.conv & ~bad)
-  return x, info
+  o = _solve(A, b, lo, hi, w, eps, damping, al, au, x0, int(iters), active0 is not None)
+  info = SolveInfo(residual=o.residual, objective=o.objective, at_lower=o.at_lo,
+                   at_upper=o.at_hi, exact=o.exact, iterations=o.it, nonfinite=o.bad,
+                   converged=o.conv)
+  return o.x, info
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(9,))
-def _solve(A, b, lo, hi, w, eps, damping, al, au, iters):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(10, 11))
+def _solve(A, b, lo, hi, w, eps, damping, al, au, x0, iters, warm):
   """The iteration's `_Out`; its derivative is that of `_final`, the closed form on the
   final face (implicit differentiation, SPEC section 4)."""
-  return _iterate(iters)(A, b, lo, hi, w, eps, damping, al, au)
+  return _iterate(iters, warm)(A, b, lo, hi, w, eps, damping, al, au, x0)
 
 
 def _float0_like(x):
@@ -570,14 +632,19 @@ def _float0_like(x):
 
 
 @_solve.defjvp
-def _solve_jvp(iters, primals, tangents):
-  o = _iterate(iters)(*primals)
-  final = lambda *a: _final(*a, o.zbar, o.at_lo, o.at_hi, o.x)
+def _solve_jvp(iters, warm, primals, tangents):
+  o = _iterate(iters, warm)(*primals)
+
+  def final(A, b, lo, hi, w, eps, damping):
+    A, b, lo, hi, w, _, _ = _sanitize(A, b, lo, hi, w, lo)
+    return _final(A, b, lo, hi, w, eps, damping, o.zbar, o.at_lo, o.at_hi, o.x)
+
   _, dx = jax.jvp(final, primals[:7], tangents[:7])
+  dx = jnp.where(o.bad, 0.0, dx)
   zero = jnp.zeros_like
-  return o, _Out(dx, _float0_like(o.at_lo), _float0_like(o.at_hi), _float0_like(o.it),
-                 _float0_like(o.conv), zero(o.residual), zero(o.objective),
-                 _float0_like(o.exact), zero(o.zbar))
+  f0 = _float0_like
+  return o, _Out(dx, f0(o.at_lo), f0(o.at_hi), f0(o.it), f0(o.conv), zero(o.residual),
+                 zero(o.objective), f0(o.exact), zero(o.zbar), f0(o.bad))
 
 
 def _posed(A, b, w, damping):
