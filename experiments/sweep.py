@@ -75,12 +75,17 @@ PROG = "python -m experiments.sweep"
 DEFAULTS = dict(episodes=512, steps=150, chunk=256, plant="kinematic", substeps=0,
                 controllers="qp,inverse_jacobian,wln,gpm,iterative_gpm", out="results/sweep", seed=0, tol_px=1.0,
                 float32=False, cache_dir=os.path.expanduser("~/.cache/qpjax/xla"), compile_workers=2,
-                max_chunks=0, distributed=False, sampling={})
+                max_chunks=0, distributed=False, preset="mixture", sampling={})
+# Sampling presets (`--preset`): the base that --config's "sampling" and --set override. "mixture" (the
+# default): envs.sampling.MIXTURE -- a quarter of the episodes each with a blocking limit, a start near a limit
+# and a target near the boundary singularity, IBVS gains up to 3x -- so that the default run separates the
+# controllers; "plain": envs.sampling.DEFAULTS alone (the runs documented before the mixture existed).
+PRESETS = ("mixture", "plain")
 CONFIG_TYPES = dict(controllers=(str, list), tol_px=float)  # other keys: the type of their default
 PLANTS = ("kinematic", "dynamic")
 
 FACTORS = ("accel_ratio", "depth_scale", "focal_scale", "noise_std", "latency", "payload", "h", "start_err",
-           "block")
+           "block", "near_limit", "stretch", "lam")
 STAMP_KEYS = ("episodes", "steps", "chunk", "plant", "substeps", "seed", "tol_px", "float32")
 # the files that define the episodes and the per-episode metrics (relative to the repository root): a resumed
 # run refuses chunks made when their SHA-256 differed. experiments/ (chunking, report) is not among them.
@@ -105,12 +110,12 @@ def _check_sampling(where: str, samp) -> dict:
   types = _sampling_types()
   out = {}
   for k, v in samp.items():
-    if k == "q_home":
+    if k in ("q_home", "q_stretch"):
       if not (isinstance(v, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
-        raise QpjaxError(f"{where}.q_home must be a list of numbers, got {v!r}")
+        raise QpjaxError(f"{where}.{k} must be a list of numbers, got {v!r}")
       out[k] = [float(x) for x in v]
     elif k not in types:
-      raise QpjaxError(f"{where}.{k}: unknown sampling field; known: {sorted(types) + ['q_home']}")
+      raise QpjaxError(f"{where}.{k}: unknown sampling field; known: {sorted(types) + ['q_home', 'q_stretch']}")
     else:
       out[k] = _cli.check_value(f"{where}.{k}", v, types[k])
   return out
@@ -169,6 +174,10 @@ def parse_args(argv=None) -> argparse.Namespace:
   p.add_argument("--steps", type=int, help=f"control steps T per episode (default {DEFAULTS['steps']})")
   p.add_argument("--chunk", type=int, help=f"episodes per chunk (default {DEFAULTS['chunk']})")
   p.add_argument("--plant", choices=PLANTS, help="kinematic (ramp) or dynamic (MJX)")
+  p.add_argument("--preset", choices=PRESETS,
+                 help="sampling base that --set overrides: mixture (default: blocking limits, starts near limits, "
+                      "targets near the singularity, fast tasks; envs.sampling.MIXTURE) or plain "
+                      "(envs.sampling.DEFAULTS)")
   p.add_argument("--substeps", type=int, help="dynamic plant physics steps per period (0: ceil(h_max/2ms))")
   p.add_argument("--controllers", help=f"comma-separated names (default {DEFAULTS['controllers']})")
   p.add_argument("--out", help=f"output folder (default {DEFAULTS['out']})")
@@ -211,6 +220,11 @@ def parse_args(argv=None) -> argparse.Namespace:
 
   if cfg["plant"] not in PLANTS:
     raise QpjaxError(f"{src('plant')} must be one of {list(PLANTS)}, got {cfg['plant']!r}")
+  if cfg["preset"] not in PRESETS:
+    raise QpjaxError(f"{src('preset')} must be one of {list(PRESETS)}, got {cfg['preset']!r}")
+  if cfg["preset"] == "mixture":
+    from envs import sampling as _sampling
+    cfg["sampling"] = {**_sampling.MIXTURE, **cfg["sampling"]}
   for k, lo in (("episodes", 1), ("steps", 1), ("chunk", 1), ("substeps", 0), ("compile_workers", 1),
                 ("max_chunks", 0)):
     if cfg[k] < lo:
@@ -421,7 +435,7 @@ def command_line(stamp: dict, controllers, out: str) -> str:
   parts += ["--seed", str(s["seed"]), "--tol-px", format(s["tol_px"], "g")]
   if s["float32"]:
     parts.append("--float32")
-  parts += ["--controllers", ",".join(controllers), "--out", out]
+  parts += ["--controllers", ",".join(controllers), "--out", out, "--preset", "plain"]
   samp = s.get("sampling") or {}
   sets = [f"{k}={format(v, 'g') if isinstance(v, float) else v}" for k, v in samp.items()
           if k in sampling.DEFAULTS and v != sampling.DEFAULTS[k]]
