@@ -90,7 +90,7 @@ DEFAULT_EPS = 1e-12
 EPS_FLOOR = {"float64": 1e-12, "float32": 1e-5}
 EPS_MAX = {"float64": 1e-8, "float32": 1e-4}
 CENTRE_WEIGHT = {"float64": 1e-8, "float32": 3e-4}  # ~ sqrt(machine eps)
-DEFAULT_ITERS = 50
+DEFAULT_ITERS = 150
 PDAS_ITERS = 2
 TOL_FACTOR = 16
 TOL_GAP = {"float64": 1e-11, "float32": 1e-6}
@@ -433,7 +433,7 @@ def _to_leading(v):
 # yet converged, gathered into a batch of 1/STAGES[k][1] of the size, up to STAGES[k][0]
 # iterations, and so on (a stage whose problems do not fit runs on the whole batch). The
 # cost follows the mean iteration count instead of the slowest problem's.
-STAGES = ((4, 1), (8, 2), (16, 8), (None, 32))
+STAGES = ((4, 1), (8, 2), (16, 8), (48, 32), (None, 256))
 _MIN_STAGED = 2048  # smaller batches run in one stage
 
 
@@ -556,7 +556,7 @@ def solve_box_lsq(A, b, lo, hi, weights=None, eps=DEFAULT_EPS, iters: int = DEFA
       values are raised to it); values above `EPS_MAX` (float64 1e-8, float32 1e-4: a
       larger weight makes the refinement creep along ill-conditioned directions) raise
       `QpjaxError`.
-    iters: static cap on the iterations (default 50); the loop stops earlier when every
+    iters: static cap on the iterations (default 150); the loop stops earlier when every
       problem is converged. A cold start needs about one iteration per active bound, and
       one more for the proximal refinement; a warm start from the right set needs one.
     x0: optional (n,) point for the non-finite fallback (the box point nearest to it).

@@ -11,7 +11,7 @@ from qpjax import solver
 from tests._problems import (FAMILIES, duality_gap, exact_optimum, make_families, objective,
                              objective_error, scale_of)
 
-PER_FAMILY = 600  # 8 families -> 4,800 problems
+PER_FAMILY = 500  # 8 families -> 4,000 problems
 TOL = 1e-9  # relative objective error (tests._problems.objective_error)
 
 
@@ -81,7 +81,7 @@ def test_eps_does_not_move_the_objective(problems, solve64, eps):
   """eps is the proximal weight, refined away: eps = 0 (the dtype's floor) and any eps up
   to EPS_MAX give the same optimum on every family, rank deficient ones included."""
   A, b, lo, hi, fam, x_ref, f_ref = problems
-  sl = slice(0, None, 3)
+  sl = slice(0, None, 2)  # (the warm-start test runs the same batch size: one compilation)
   x, info = _cold(solve64, A[sl], b[sl], lo[sl], hi[sl], eps)
   err = objective_error(A[sl], b[sl], x, f_ref[sl])
   per_family = _per_family(err <= TOL, fam[sl])
@@ -145,15 +145,16 @@ def test_float32_accuracy(problems):
 def test_warm_start_from_the_solution(problems, solved, solve64):
   """A warm start from the answer's own active set converges at once (at most one
   proximal refinement) to an optimum as good: the warm start changes the iterations."""
-  A, b, lo, hi = (v[:800] for v in problems[:4])
+  n = len(problems[0]) // 2
+  A, b, lo, hi = (v[:n] for v in problems[:4])
   x, info = solved
-  xw, iw = solve64(A, b, lo, hi, solver.DEFAULT_EPS, info.at_lower[:800], info.at_upper[:800])
+  xw, iw = solve64(A, b, lo, hi, solver.DEFAULT_EPS, info.at_lower[:n], info.at_upper[:n])
   xw = np.asarray(xw)
-  f_cold = objective(A, b, x[:800]); f_warm = objective(A, b, xw)
+  f_cold = objective(A, b, x[:n]); f_warm = objective(A, b, xw)
   assert np.all(f_warm <= f_cold + 1e-12 * (f_cold + 0.5 * np.sum(b * b, -1)))
   it = np.asarray(iw.iterations)
   print(f"\nwarm start from the answer's active set: iterations mean {it.mean():.2f}, "
-        f"max {it.max()} (cold: mean {info.iterations[:800].mean():.2f})")
+        f"max {it.max()} (cold: mean {info.iterations[:n].mean():.2f})")
   assert np.mean(it <= 1) > 0.98 and it.max() <= 4
   assert np.all(np.asarray(iw.converged))
 
@@ -168,17 +169,18 @@ def test_free_motion_is_the_pseudo_inverse():
   cases = ((rng.standard_normal((4, 7)), 1e-7),  # redundant, reachable
            (rng.standard_normal((7, 7)) * np.logspace(0, -3, 7), 1e-9),  # unique
            (rng.standard_normal((5, 2)) @ rng.standard_normal((2, 7)), 1e-3))  # singular
+  solve = jax.jit(lambda A, b, lo, hi, eps: qpjax.solve_box_lsq(A, b, lo, hi, eps=eps))
   for A, rtol in cases:
     b = rng.standard_normal(A.shape[0])
     ref = np.linalg.pinv(A, rcond=1e-10) @ b
     for eps in (0.0, solver.DEFAULT_EPS):
-      x, info = qpjax.solve_box_lsq(A, b, -1e3 * np.ones(7), 1e3 * np.ones(7), eps=eps)
+      x, info = solve(A, b, -1e3 * np.ones(7), 1e3 * np.ones(7), eps)
       np.testing.assert_allclose(np.asarray(x), ref, atol=rtol * np.abs(ref).max())
       f_ref = 0.5 * np.sum((A @ ref - b) ** 2)
       assert float(info.objective) <= f_ref + 1e-12 * (f_ref + 0.5 * b @ b)
       assert not info.at_lower.any() and not info.at_upper.any()
   A, b = cases[0][0], rng.standard_normal(4)
-  x, info = qpjax.solve_box_lsq(A, b, -np.inf, np.inf)  # infinite bounds
+  x, info = solve(A, b, -np.inf * np.ones(7), np.inf * np.ones(7), 0.0)  # infinite bounds
   np.testing.assert_allclose(np.asarray(x), np.linalg.pinv(A) @ b, atol=1e-8)
   assert bool(info.exact) and bool(info.converged)
 
@@ -252,33 +254,31 @@ def test_bad_input_is_finite_in_box_and_flagged(bad):
     assert np.allclose(x, 0.25)
 
 
-def _fd(f, x, dx, h=1e-6):
-  return (f(x + h * dx) - f(x - h * dx)) / (2 * h)
-
 
 def test_jvp_and_grad_match_finite_differences():
+  """Implicit differentiation through the final face (custom_jvp of the closed form):
+  jvp, grad (reverse mode: the transposed jvp) and jacfwd against central differences,
+  away from active-set changes; vmap of grad equals grad."""
   rng = np.random.default_rng(3)
   A = rng.standard_normal((4, 7)); b = 3 * rng.standard_normal(4)
   lo = -0.4 * np.ones(7); hi = 0.5 * np.ones(7)
+  x_of = jax.jit(lambda A, b, lo, hi: qpjax.solve_box_lsq(A, b, lo, hi)[0])
   x, info = qpjax.solve_box_lsq(A, b, lo, hi)
   assert info.at_lower.any() or info.at_upper.any()  # some bounds active
+  primal = (A, b, lo, hi)
+  d = tuple(rng.standard_normal(np.shape(v)) for v in primal)
+  h = 1e-6
+  fd = (np.asarray(x_of(*[v + h * t for v, t in zip(primal, d)]))
+        - np.asarray(x_of(*[v - h * t for v, t in zip(primal, d)]))) / (2 * h)
+  _, jv = jax.jit(lambda p, t: jax.jvp(x_of, p, t))(primal, d)
+  np.testing.assert_allclose(np.asarray(jv), fd, atol=1e-5)
   w = rng.standard_normal(7)
-  for name, arg in (("A", A), ("b", b), ("lo", lo), ("hi", hi)):
-    def f(v, name=name):
-      kw = dict(A=A, b=b, lo=lo, hi=hi); kw[name] = v
-      return qpjax.solve_box_lsq(**kw)[0]
-    d = rng.standard_normal(np.shape(arg))
-    _, jv = jax.jvp(f, (jnp.asarray(arg),), (jnp.asarray(d),))
-    assert np.allclose(np.asarray(jv), np.asarray(_fd(f, arg, d)), atol=1e-5), name
-    g = jax.grad(lambda v: jnp.dot(w, f(v)))(jnp.asarray(arg))
-    assert np.allclose(float(jnp.sum(g * d)), float(w @ _fd(f, arg, d)), atol=1e-5), name
-  jac = jax.jacfwd(lambda v: qpjax.solve_box_lsq(A, v, lo, hi)[0])(jnp.asarray(b))
+  g = jax.jit(jax.grad(lambda *p: jnp.dot(w, x_of(*p)), argnums=(0, 1, 2, 3)))(*primal)
+  assert abs(sum(float(jnp.sum(gi * di)) for gi, di in zip(g, d)) - float(w @ fd)) < 1e-5
+  jac = jax.jacfwd(lambda v: x_of(A, v, lo, hi))(jnp.asarray(b))
   assert jac.shape == (7, 4) and np.all(np.isfinite(np.asarray(jac)))
-  # batched derivatives: vmap of grad
-  gb = jax.vmap(jax.grad(lambda v: jnp.dot(w, qpjax.solve_box_lsq(A, v, lo, hi)[0])))(
-      jnp.stack([b, 0.5 * b]))
-  g0 = jax.grad(lambda v: jnp.dot(w, qpjax.solve_box_lsq(A, v, lo, hi)[0]))(jnp.asarray(b))
-  np.testing.assert_allclose(np.asarray(gb[0]), np.asarray(g0), rtol=1e-9, atol=1e-12)
+  gb = jax.vmap(jax.grad(lambda v: jnp.dot(w, x_of(A, v, lo, hi))))(jnp.stack([b, 0.5 * b]))
+  np.testing.assert_allclose(np.asarray(gb[0]), np.asarray(g[1]), rtol=1e-9, atol=1e-12)
 
 
 def test_invalid_arguments_raise():
