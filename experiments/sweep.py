@@ -759,7 +759,9 @@ def _plots(out: str, tables: dict[str, dict], provenance: str = "") -> list[str]
   labels = dict(accel_ratio="true / estimated acceleration limit", depth_scale="depth estimate / true depth",
                 focal_scale="focal estimate / true focal length", noise_std="feature noise std [px]",
                 latency="one-step latency (0/1)", payload="payload [kg]", h="control period [s]",
-                start_err="initial feature error [px]", block="blocked joint (-1: none)")
+                start_err="initial feature error [px]", block="blocked joint (-1: none)",
+                near_limit="joint starting near a limit (-1: none)",
+                stretch="target near the boundary singularity (0/1)", lam="IBVS gain [1/s]")
   for fac in FACTORS:
     if not all(fac in cols for cols in tables.values()):
       continue
