@@ -508,10 +508,22 @@ def _iterate(iters: int, warm: bool):
 def _final(A, b, lo, hi, w, eps, damping, zbar, at_lo, at_hi, x_loop):
   """The output: the iteration's last face solve (final face, final centre `zbar`) again,
   in differentiable form: the closed form that implicit differentiation differentiates.
-  Returns x (n,) in the box."""
+
+  The centre's value is the iteration's; its derivative is that of the proximal centre
+  z_c (the least-norm point), which is what the answer follows along null(A_F) when the
+  minimiser is not unique (free motion of a redundant robot: dx/db = A^+). Returns x (n,)
+  in the box."""
+  sg = jax.lax.stop_gradient
   p = _problem(A, b, lo, hi, w, eps, damping, barriers=False)
-  zref = p.d * jax.lax.stop_gradient(x_loop)
-  z = _face_solve(p, jnp.broadcast_to(p.eps, p.lo.shape), zbar, at_lo | at_hi,
+  zero = jnp.zeros_like(p.lo)
+  zc = jnp.clip(_face_solve(p, p.gamma, zero, p.eq, p.lo, zero, p.c, barriers=False), p.lo, p.hi)
+  zbar = zbar + (zc - sg(zc))
+  zref = p.d * sg(x_loop)
+  # The derivative's proximal weight: ~sqrt(machine eps) (CENTRE_WEIGHT), not eps. The
+  # derivative is (H + mu)_FF^{-1} (...): along null(A_F) it is the centre's, and a tiny mu
+  # would amplify the rounding of the rest there by 1 / mu (measured 1e-4 at mu = 1e-12).
+  mu = jnp.maximum(p.eps, CENTRE_WEIGHT[jnp.dtype(p.A.dtype).name])
+  z = _face_solve(p, jnp.broadcast_to(mu, p.lo.shape), zbar, at_lo | at_hi,
                   jnp.where(at_lo, p.lo, p.hi), zref, _grad(p, zref, _residual_z(p, zref)),
                   barriers=False)
   x = z / p.d

@@ -279,6 +279,13 @@ def test_jvp_and_grad_match_finite_differences():
   assert jac.shape == (7, 4) and np.all(np.isfinite(np.asarray(jac)))
   gb = jax.vmap(jax.grad(lambda v: jnp.dot(w, x_of(A, v, lo, hi))))(jnp.stack([b, 0.5 * b]))
   np.testing.assert_allclose(np.asarray(gb[0]), np.asarray(g[1]), rtol=1e-9, atol=1e-12)
+  # a redundant task in free motion: x = A^+ b, whose derivative is A^+ (the minimiser is
+  # not unique; the answer follows the least-norm centre along null(A))
+  big = 1e3 * np.ones(7)
+  jb = jax.jacfwd(lambda v: x_of(A, v, -big, big))(jnp.asarray(0.01 * b))
+  np.testing.assert_allclose(np.asarray(jb), np.linalg.pinv(A), atol=1e-6)
+  ja = jax.jacrev(lambda v: x_of(A, v, -big, big))(jnp.asarray(0.01 * b))
+  np.testing.assert_allclose(np.asarray(ja), np.linalg.pinv(A), atol=1e-6)
 
 
 def test_invalid_arguments_raise():
