@@ -412,6 +412,10 @@ def summarize(job: Job, m: dict, tr: dict | None, robot, i: int) -> tuple[dict, 
                  max_tool_z_in_reach_m=float(trace["tool"][:upto][inr, 2].max()) if inr.any() else None)
       near = _near_base_window(case, trace, upto)
       out.update(near)
+      outr = ~reach[:upto] & (np.arange(upto) > 200)
+      out["max_dist_out_of_reach_m"] = float(dist[:upto][outr].max()) if outr.any() else None
+      # what the abort hides: the plant clips the command and the episode goes on
+      out["dist_after_fail_max_m"] = None if fail is None else float(dist[fail:fail + 300].max())
       trace["reach"] = reach
       trace["qn"] = np.asarray(qpjax.baselines.normalized_joints(robot.limits, jnp.asarray(trace["q"])))
     return out, trace
@@ -460,10 +464,11 @@ def _plt():
   return plt
 
 
-def fig_image(traces: dict, path: str, title: str, fail: dict):
+def fig_image(traces: dict, path: str, title: str, fail: dict, labels=None):
   plt = _plt()
+  labels = labels or {}
   names = list(traces)
-  fig, axs = plt.subplots(1, len(names), figsize=(2.3 * len(names), 2.3), sharex=True, sharey=True)
+  fig, axs = plt.subplots(1, len(names), figsize=(3.0 * len(names), 2.9), sharex=True, sharey=True)
   for ax, n in zip(np.atleast_1d(axs), names):
     tr = traces[n]
     s = tr["s"].reshape(len(tr["s"]), -1, 2)
@@ -476,7 +481,7 @@ def fig_image(traces: dict, path: str, title: str, fail: dict):
       ax.plot(*tr["s_star"][2 * k:2 * k + 2], "kx", ms=4)
     ax.add_patch(plt.Rectangle((-320, -240), 640, 480, fill=False, lw=0.8))
     ax.set_xlim(-360, 360); ax.set_ylim(280, -280); ax.set_aspect("equal")
-    ax.set_title(LABELS[n] + ("" if fail.get(n) is None else f"\n(fails at {fail[n]})"), fontsize=8)
+    ax.set_title(labels.get(n, LABELS[n]) + ("" if fail.get(n) is None else f"\n(fails at {fail[n]})"), fontsize=8)
     ax.tick_params(labelsize=6)
   fig.suptitle(title, fontsize=9)
   fig.tight_layout()
@@ -484,30 +489,35 @@ def fig_image(traces: dict, path: str, title: str, fail: dict):
   plt.close(fig)
 
 
-def fig_lines(series: dict, path: str, title: str, ylabel: str, hlines=(), xmax=None, ylim=None, fail=None):
+def fig_lines(series: dict, path: str, title: str, ylabel: str, hlines=(), xmax=None, ylim=None, fail=None,
+              logy=False, labels=None):
   plt = _plt()
-  fig, ax = plt.subplots(figsize=(5.0, 2.8))
+  labels = labels or {}
+  fig, ax = plt.subplots(figsize=(5.6, 3.0))
   for n, y in series.items():
-    ax.plot(np.arange(len(y)), y, color=COLORS[n], lw=1.2, label=LABELS[n])
+    ax.plot(np.arange(len(y)), y, color=COLORS[n], lw=1.2, label=labels.get(n, LABELS[n]))
     if fail and fail.get(n) is not None and fail[n] < len(y):
       ax.plot(fail[n], y[fail[n]], "x", color=COLORS[n], ms=6)
   for hl in hlines:
     ax.axhline(hl, color="k", lw=0.6, ls="--")
   if xmax:
     ax.set_xlim(0, xmax)
+  if logy:
+    ax.set_yscale("log")
   if ylim:
     ax.set_ylim(*ylim)
   ax.set_xlabel("iteration", fontsize=8); ax.set_ylabel(ylabel, fontsize=8); ax.tick_params(labelsize=7)
-  ax.set_title(title, fontsize=9); ax.legend(fontsize=6)
+  ax.set_title(title, fontsize=8); ax.legend(fontsize=6)
   fig.tight_layout()
   fig.savefig(path, dpi=DPI)
   plt.close(fig)
 
 
 def fig_joints(traces: dict, path: str, title: str, fail: dict, key="qn", ylabel="normalised position",
-               hlines=(-1.0, 1.0), ylim=(-1.1, 1.1), xmax=None):
+               hlines=(-1.0, 1.0), ylim=(-1.1, 1.1), xmax=None, labels=None):
   """The paper's joint plots, every joint: one panel per joint, one line per controller (up to its failure)."""
   plt = _plt()
+  labels = labels or {}
   fig, axs = plt.subplots(2, 4, figsize=(10.0, 4.4), sharex=True)
   axs = axs.ravel()
   for j in range(7):
@@ -515,7 +525,7 @@ def fig_joints(traces: dict, path: str, title: str, fail: dict, key="qn", ylabel
     for n, t in traces.items():
       y = t[key][:, j]
       upto = len(y) if fail.get(n) is None else fail[n] + 1
-      ax.plot(np.arange(upto), y[:upto], color=COLORS[n], lw=1.0, label=LABELS[n])
+      ax.plot(np.arange(upto), y[:upto], color=COLORS[n], lw=1.0, label=labels.get(n, LABELS[n]))
     for hl in hlines:
       ax.axhline(hl, color="k", lw=0.5, ls="--")
     if ylim:
@@ -555,14 +565,15 @@ def fig_floor(traces: dict, path: str, title: str, fail: dict):
   plt.close(fig)
 
 
-def fig_velocity_error(traces: dict, path: str, title: str, case, s_star, window: int):
+def fig_velocity_error(traces: dict, path: str, title: str, case, s_star, window: int, labels=None):
   """8.2 (Fig. 8): |desired - achieved| image velocity, and the angle between the two, first `window` steps."""
   plt = _plt()
+  labels = labels or {}
   fig, (a1, a2) = plt.subplots(1, 2, figsize=(8.0, 2.8))
   for n, t in traces.items():
     dv, ang, _ = image_velocity_terms(t["s"], case.lam, s_star, case.h, window + 1)
-    a1.plot(dv, color=COLORS[n], lw=1.1, label=LABELS[n])
-    a2.plot(ang, color=COLORS[n], lw=1.1, label=LABELS[n])
+    a1.plot(dv, color=COLORS[n], lw=1.1, label=labels.get(n, LABELS[n]))
+    a2.plot(ang, color=COLORS[n], lw=1.1, label=labels.get(n, LABELS[n]))
   a1.set_ylabel("|desired - achieved| [px/s]", fontsize=8)
   a2.set_ylabel("angle(desired, achieved) [deg]", fontsize=8)
   for a in (a1, a2):
@@ -575,36 +586,67 @@ def fig_velocity_error(traces: dict, path: str, title: str, case, s_star, window
 
 
 def make_figures(out_dir, results, traces, robot, jobs):
-  """Every figure of the paper this run can draw (PNG, `DPI`)."""
+  """Every figure of the paper this run can draw (PNG, `DPI`).
+
+  Names: `<case>_<what>.png` for the setup that reproduces the paper (8.1 / 8.2: the inverse Jacobian through the
+  camera screw, the four others through the composite image Jacobian; 8.3 and 8.4 as run), and
+  `<case>_<interface>_<what>.png` for 8.1 / 8.2 with all five controllers through one interface. <what>: features
+  (image-plane paths), joints (every joint, normalised), joint4, velocity_error (8.2), joint1_velocity and
+  joint_velocities (8.3), floor and distance (8.4)."""
   p = lambda name: os.path.join(out_dir, name + ".png")
+
+  def ibvs_figs(stem, trs, fail, title, case, labels=None):
+    fig_image(trs, p(stem + "_features"), title, fail, labels=labels)
+    fig_joints(trs, p(stem + "_joints"), title + ": joints", fail, hlines=(-1, 1, -0.8, 0.8), labels=labels)
+    if case.name in ("joint_limits", "velocity_limits"):
+      fig_lines({n: np.where(np.arange(len(t["qn"])) <= (fail[n] if fail[n] is not None else 1 << 30),
+                             t["qn"][:, 3], np.nan) for n, t in trs.items()},
+                p(stem + "_joint4"), title + ":\njoint 4 (E1)", "normalised position", hlines=(1.0, 0.8), fail=fail,
+                labels=labels)
+    if case.name == "velocity_limits":
+      fig_velocity_error(trs, p(stem + "_velocity_error"), title + ": image velocity, first steps", case,
+                         trs["qp"]["s_star"] if "qp" in trs else next(iter(trs.values()))["s_star"],
+                         S.VELOCITY_WINDOW, labels=labels)
+
   for j in jobs:
     if j.case.name.startswith("velocity_limits_lam"):  # the 8.2 gain sweep: summary only
       continue
     trs = traces[j.key]
     fail = {n: results[j.key]["controllers"][n]["fail_step"] for n in trs}
-    title = results[j.key]["title"] + ("" if j.interface == "pbvs" else f" [{j.interface} interface]")
-    stem = j.key.replace("/", "_")
+    name = j.case.name
     if j.interface == "pbvs":
-      fig_floor(trs, p(stem + "_floor"), title + ": tool and car (floor plane)", fail)
+      title = results[j.key]["title"]
+      fig_floor(trs, p(name + "_floor"), f"8.4 {name}: tool and car paths", fail)
       fig_lines({n: np.where(np.arange(len(t["dist"])) <= (fail[n] if fail[n] is not None else 1 << 30),
                              t["dist"], np.nan) for n, t in trs.items()},
-                p(stem + "_distance"), title + ": tool - target distance", "distance [m]", fail=fail)
-      fig_joints(trs, p(stem + "_joints"), title + ": joints", fail, hlines=(-1, 1, -0.8, 0.8))
+                p(name + "_distance"), title + ":\ntool - target distance", "distance [m]", fail=fail, logy=True,
+                ylim=(1e-4, 1.0))
+      fig_joints(trs, p(name + "_joints"), title + ": joints", fail, hlines=(-1, 1, -0.8, 0.8))
       continue
-    fig_image(trs, p(stem + "_image"), title, fail)
-    fig_joints(trs, p(stem + "_joints"), title + ": joints", fail, hlines=(-1, 1, -0.8, 0.8))
-    if j.case.name == "velocity_limits":
-      s_star = next(iter(trs.values()))["s_star"]
-      fig_velocity_error(trs, p(stem + "_velocity_error"), title + ": image velocity, first steps", j.case, s_star,
-                         S.VELOCITY_WINDOW)
-    if j.case.name.startswith("singularity"):
+    if name.startswith("singularity"):
+      title = results[j.key]["title"]
+      ibvs_figs(name, trs, fail, title, j.case)
       v1 = float(robot.limits.v_max[0])
-      fig_lines({n: t["qd"][:, 0] / v1 for n, t in trs.items()}, p(stem + "_joint1_velocity"),
+      fig_lines({n: t["qd"][:, 0] / v1 for n, t in trs.items()}, p(name + "_joint1_velocity"),
                 title + ": joint 1 command", "normalised velocity", hlines=(-1, 1),
-                ylim=(-20, 20) if j.case.name == "singularity_unlimited" else None, fail=fail)
+                ylim=(-20, 20) if name == "singularity_unlimited" else None, fail=fail)
       fig_joints({n: dict(qv=t["qd"] / np.asarray(robot.limits.v_max)) for n, t in trs.items()},
-                 p(stem + "_joint_velocities"), title + ": joint velocity commands", fail, key="qv",
+                 p(name + "_joint_velocities"), title + ": joint velocity commands", fail, key="qv",
                  ylabel="normalised velocity", ylim=(-3, 3))
+      continue
+    title = results[j.key]["title"] + f" [all through the {j.interface} interface]"
+    ibvs_figs(f"{name}_{j.interface}", trs, fail, title, j.case)
+  # 8.1 / 8.2 in the setup that reproduces the paper (docs/paper_results.md)
+  for case in (S.JOINT_LIMITS, S.VELOCITY_LIMITS):
+    im, sc = f"{case.name}/image", f"{case.name}/screw"
+    if im not in traces or sc not in traces or "inverse_jacobian" not in traces[sc]:
+      continue
+    trs = dict(traces[im])
+    trs["inverse_jacobian"] = traces[sc]["inverse_jacobian"]
+    fail = {n: results[im]["controllers"][n]["fail_step"] for n in trs}
+    fail["inverse_jacobian"] = results[sc]["controllers"]["inverse_jacobian"]["fail_step"]
+    ibvs_figs(case.name, trs, fail, results[im]["title"] + " [paper's setup]", case,
+              labels={"inverse_jacobian": "inverse Jacobian (screw)"})
 
 
 def make_filmstrips(out_dir, traces, robot):
@@ -713,8 +755,8 @@ def _cell(sm: dict, interface: str) -> str:
     else:
       txt = f"tracks, final {1e3 * sm['final_dist_m']:.1f} mm" + ("" if sm["success"] else " (> 2 cm: fails)")
     if sm.get("near_base_steps"):
-      txt += (f"; near base: max {1e3 * sm['near_base_max_dist_m']:.0f} mm, tool up to "
-              f"{1e3 * sm['near_base_max_dz_m']:.0f} mm high, tilt {sm['near_base_max_tilt_deg']:.1f}°")
+      txt += (f"; near base: max {1e3 * sm['near_base_max_dist_m']:.1f} mm, tool up to "
+              f"{1e3 * sm['near_base_max_dz_m']:.1f} mm high, tilt {sm['near_base_max_tilt_deg']:.1f}°")
     e1 = sm["first_hit_step"][3]
     return txt + (f"; E1 at its stop from {e1}" if e1 is not None else f"; max E1 {sm['max_norm_q4']:.3f}")
   if sm["fail_step"] is not None:

@@ -2,10 +2,10 @@
 
 Everything here is a concrete number; `experiments/paper.py` only reads it. The numbers were chosen to
 produce the phenomenon each experiment is about (SPEC 8: "choose concrete initial poses and targets that
-produce each phenomenon"), using ONLY the scene geometry and the behaviour of the inverse-Jacobian
-baseline as the selection criterion (never the outcome of the QP controller or of the avoidance
-baselines). How each was found is written next to it; where the search did not give what the paper
-describes, docs/paper_results.md says so.
+produce each phenomenon"). The 8.1 scene comes from the search at the end of this file (`--search`), scored on
+all five controllers with the program of `experiments/paper.py`; 8.3 and 8.4 are the paper's geometry (8.4 plus
+variants near the base). How each was found is written next to it; where the search did not give what the
+paper describes, docs/paper_results.md says so.
 
 Conventions: joint order S1 S2 S3 E1 E2 W1 W2 (joint 4 = E1, index 3); radians; control period h [s];
 IBVS gain lam [1/s]; the cube scene of `envs.ibvs` (f = 800 px, 640 x 480, corners 4 and 7: two diagonal
@@ -53,32 +53,44 @@ class IbvsCase:
 
 
 # --------------------------------------------------------------------------- 8.1 / 8.2 joint limits
-# Found by `python -m experiments.paper_scenes --search` (the search at the end of this file, scored on all five
-# controllers with the program of experiments/paper.py); the chosen sample and its score are recorded here.
-# PROVISIONAL: sample 483 of the 1,024-sample pilot (seed 0); replaced by the 10,000-sample search below.
-CUBE_81 = (0.3805, 0.2691, 0.025)
-Q0_81 = (-0.2955, -0.3974, -0.2195, 2.2069, 0.5522, 1.5615, 0.332)
-QT_81 = (0.2259, -0.3853, -0.2584, 2.0347, 0.3214, 1.5876, 1.117)
+# Found by `python -m experiments.paper_scenes --search --samples 10000` (seed 0, CPU, 33 min; the search at the
+# end of this file, with the program of experiments/paper.py; results/paper_search_cpu10k/search.json):
+#   inverse Jacobian through the composite image Jacobian (A = L V J): fails at E1 in 0 of 10,000 samples
+#     (succeeds in 9,974; E1 reaches >= 0.999 of its range in 23 without failing);
+#   inverse Jacobian through the camera screw (A = V J, b = -lam L^+ e): fails at E1 in 28 of 10,000;
+#   of those 28, QP, WLN, GPM and iterative GPM (image Jacobian) all succeed with zero hits and image paths within
+#     10 px of the straight lines in 26 (GPM hits a stop in the other 2).
+# Chosen by `rank` among the 26: start E1 below 0.8 of its range, then the earliest inverse-Jacobian failure:
+# sample 4598. Its score (T = 800, lam = 1, plant "fast"): inverse Jacobian (screw) E1 at its upper stop from step
+# 52, a feature leaves the image at step 138; through the image Jacobian it succeeds (E1 max 0.970). QP, WLN, GPM,
+# iterative GPM (image): success, 0 hits, max line deviation 3.1 / 1.3 / 1.9 / 1.1 px; max E1 0.969 / 0.835 / 0.944 /
+# 0.804.
+CUBE_81 = (0.270832, 0.128707, 0.025)
+Q0_81 = (-0.274543, -0.488718, -0.377707, 1.798733, 0.229984, 1.928056, -0.276569)
+QT_81 = (0.194031, -0.126631, -0.072607, 2.247913, 0.298823, 1.381221, 0.697813)
 
 JOINT_LIMITS = IbvsCase(
     name="joint_limits", title="8.1 joint limits (plant: real positions, no v/a limits)",
     cube_center=CUBE_81, q0=Q0_81, q_target=QT_81, swap_features=False, plant="fast", lam=1.0, h=0.01,
     T=800,
-    why="the camera-screw inverse Jacobian's straight-line feature motion bends E1 into its upper stop; "
-        "found by the scene search (see paper_scenes.py).")
+    why="the camera-screw inverse Jacobian's straight-line feature motion bends E1 into its upper stop; start E1 "
+        "0.752, target 0.940 of the range; found by the scene search (sample 4598 of 10,000).")
 
-# 8.2: the same start and target, a faster task (gain LAM_82) so that the real acceleration and velocity limits
-# bind at the start; VELOCITY_GAINS: the same task at several gains (a table in summary.json).
-LAM_82 = 4.0
+# 8.2: the same task (start, target and gain, as in the paper: "the positioning task illustrated in Fig. 4") with the
+# real velocity and acceleration limits in the plant. In this scene they bind at lam = 1 already (the avoidance
+# baselines command up to 1.6 x v_max at the start); VELOCITY_GAINS: the same task at larger gains (faster task),
+# a table in summary.json and docs/paper_results.md.
+LAM_82 = 1.0
 VELOCITY_LIMITS = dataclasses.replace(
-    JOINT_LIMITS, name="velocity_limits", title=f"8.2 the 8.1 task at lam = {LAM_82:g} + real v/a limits",
+    JOINT_LIMITS, name="velocity_limits", title="8.2 the 8.1 task + real v/a limits in the plant",
     plant="real", lam=LAM_82,
-    why="the 8.1 start and target with a gain large enough that the PA10's real velocity and acceleration "
-        "limits, imposed by the plant, bind at the start.")
-VELOCITY_GAINS = (1.0, 2.0, 4.0, 8.0)
+    why="the 8.1 task with the PA10's real velocity and acceleration limits imposed by the plant; they bind at "
+        "the start.")
+VELOCITY_GAINS = (2.0, 4.0, 8.0)
 VELOCITY_SWEEP = tuple(dataclasses.replace(VELOCITY_LIMITS, name=f"velocity_limits_lam{g:g}", lam=g,
                                            title=f"8.2 sweep: lam = {g:g}") for g in VELOCITY_GAINS)
-VELOCITY_WINDOW = 100  # steps of the 8.2 velocity-error figure and summary (the "first critical part")
+VELOCITY_WINDOW = 40  # steps of the 8.2 velocity-error figure and summary (the "first critical part", while the
+# acceleration limits bind: the baselines' commands are clipped by the plant for ~30 steps)
 
 # --------------------------------------------------------------------------- 8.3 singularity
 # The scene's home pose looks straight down at the default cube (0.65 m in front of the base) from 0.40 m;
@@ -101,7 +113,7 @@ SINGULARITY_UNLIMITED = dataclasses.replace(
 
 IBVS_CASES = (JOINT_LIMITS, VELOCITY_LIMITS, SINGULARITY, SINGULARITY_UNLIMITED) + VELOCITY_SWEEP
 FILMSTRIP_83 = (0, 40, 60, 66, 80, 150, 300, 799)  # steps shown in the 8.3 filmstrips (Figs 10, 11)
-VIEW_83 = dict(lookat=(0.45, 0.0, 0.45), distance=2.0, azimuth=90.0, elevation=-12.0)
+VIEW_83 = dict(lookat=(0.4, 0.0, 0.6), distance=2.8, azimuth=90.0, elevation=-8.0)
 
 
 # --------------------------------------------------------------------------- 8.4 RoboCatcher
@@ -128,13 +140,15 @@ class RoboCatcherCase:
 # centre is 0.08 m above the flange, so the car is reachable while its distance from the base axis is below
 # ~0.95 m: the half circle x > 0.83 m (angles -89..89 deg) is out of reach; the nearest point (0.38 m from
 # the base) needs E1 ~ 133 deg of its 137 deg limit. The car starts at 100 deg (just inside the reachable
-# half, moving counter-clockwise toward the base), at 0.5 rad/s (one lap = 12.6 s = 1257 steps of 10 ms);
-# T covers 1.1 laps so that the car is back in reach at the end. The robot starts at HOME_Q (tool above
+# half, moving counter-clockwise toward the base), at 0.25 rad/s (0.11 m/s; one lap = 25.1 s = 2513 steps of
+# 10 ms): the approach (~300 steps at lam = 2) is over before the car passes the base (near the base, within
+# 0.5 m of its axis, at steps ~340-780; out of reach at ~1190-2440; the paper: ~750 and 2200-3600 iterations);
+# T = 2800 covers 1.1 laps so that the car is back in reach at the end. The robot starts at HOME_Q (tool above
 # (0.65, 0), 0.49 m high), not on the car, as in the paper's Fig. 15 (the loop at the start).
 ROBOCATCHER = RoboCatcherCase(
     name="robocatcher", title="8.4 RoboCatcher (PBVS, plant: real limits)", q0=HOME_Q,
-    center=(0.83, 0.0, 0.0), radius=0.45, omega=0.5, phase=float(np.radians(100.0)), height=0.3, lam=2.0,
-    h=0.01, T=1400, plant="real",
+    center=(0.83, 0.0, 0.0), radius=0.45, omega=0.25, phase=float(np.radians(100.0)), height=0.3, lam=2.0,
+    h=0.01, T=2800, plant="real",
     why="car circle partly out of reach (boundary singularity) and partly close to the base (elbow limit).")
 
 # Near the base. With the paper's numbers the nearest point of the circle is 0.38 m from the base axis: the
@@ -155,7 +169,7 @@ ROBOCATCHER_NEAR_CM = dataclasses.replace(
     title="8.4 RoboCatcher near the base, task positions in cm",
     why="as robocatcher_near with the position rows in cm: the QP trades tool tilt for position error.")
 ROBOCATCHER_CASES = (ROBOCATCHER, ROBOCATCHER_NEAR, ROBOCATCHER_NEAR_CM)
-FILMSTRIP_84 = (0, 150, 300, 450, 600, 800, 1000, 1399)  # steps shown in the 8.4 filmstrips (Fig. 14)
+FILMSTRIP_84 = (0, 300, 560, 900, 1300, 1800, 2300, 2799)  # steps shown in the 8.4 filmstrips (Fig. 14)
 VIEW_84 = dict(lookat=(0.55, 0.05, 0.3), distance=2.3, azimuth=215.0, elevation=-38.0)
 
 
@@ -383,7 +397,7 @@ def search(n_samples: int, *, seed: int = 0, chunk: int = 512, lam: float = 1.0,
       avoid_ok_on_evaluated={o: int(ok[o].sum()) for o in others},
       qualifying={i: int(v.sum()) for i, v in qual.items()},
       qualifying_both=int((qual["image"] & qual["screw"]).sum()))
-  ranked = rank(res, qual, T)
+  ranked = rank(res, qual, T, samples["q0"], float(np.asarray(robot.limits.q_max)[3]))
   summary["ranked"] = [dict(i=int(i), why=w, q0=samples["q0"][i].round(4).tolist(),
                             q_target=samples["q_target"][i].round(4).tolist(),
                             cube_center=samples["cube_center"][i].round(4).tolist(),
@@ -400,16 +414,19 @@ def search(n_samples: int, *, seed: int = 0, chunk: int = 512, lam: float = 1.0,
   return summary
 
 
-def rank(res, qual, T) -> list[tuple[int, str]]:
+def rank(res, qual, T, q0=None, q_max4=None) -> list[tuple[int, str]]:
   """Qualifying samples, best first: qualifying through both interfaces before one, the image interface before
-  the screw; then the most steps the (qualifying) inverse Jacobian spends with E1 at its stop before failing
-  (the clearest failure); then the smallest worst straight-line deviation of the four avoidance controllers."""
+  the screw; then, when the starts `q0` are given, a start with E1 below iterative GPM's critical area (0.8
+  normalised, so that its stop at 0.8 of the paper's Fig. 6 can show) before one inside it; then the earliest
+  failure of the (qualifying) inverse Jacobian (the most decisive); then the smallest worst straight-line
+  deviation of the four avoidance controllers."""
   dev = np.max([res[f"{o}/image"]["line_dev_max"].max(-1) for o in ("qp", "wln", "gpm", "iterative_gpm")], 0)
   idx = np.nonzero(qual["image"] | qual["screw"])[0]
   both = qual["image"] & qual["screw"]
   im, sc = res["inverse_jacobian/image"], res["inverse_jacobian/screw"]
-  stuck = np.where(qual["image"], im["fail_step"] - im["first_hit"][:, 3], sc["fail_step"] - sc["first_hit"][:, 3])
-  order = sorted(idx, key=lambda i: (not both[i], not qual["image"][i], -stuck[i], dev[i]))
+  fail = np.where(qual["image"], im["fail_step"], sc["fail_step"])
+  inside = np.zeros(len(fail), bool) if q0 is None else (np.asarray(q0)[:, 3] / q_max4 > 0.8)
+  order = sorted(idx, key=lambda i: (not both[i], not qual["image"][i], bool(inside[i]), int(fail[i]), dev[i]))
   why = lambda i: ("both interfaces" if both[i] else "image interface" if qual["image"][i] else "screw interface")
   return [(int(i), why(i)) for i in order]
 

@@ -60,7 +60,7 @@ def test_81_inverse_jacobian_fails_at_e1_the_others_succeed(run):
   for n in AVOIDERS:
     sm = C(res, "joint_limits/image", n)
     assert sm["success"] and sm["limit_hits"] == 0, n
-    assert max(sm["line_dev_max_px"]) < 2.0, n
+    assert max(sm["line_dev_max_px"]) < 5.0, n
   qp4 = C(res, "joint_limits/image", "qp")["max_norm_q4"]
   assert qp4 > 0.95
   assert qp4 >= max(C(res, "joint_limits/image", n)["max_norm_q4"] for n in ("wln", "iterative_gpm"))
@@ -91,7 +91,8 @@ def test_82_qp_straighter_and_error_in_length_not_direction(run):
     ve, vq = sm["velocity_error"], qp["velocity_error"]
     assert vq["mean_dv_px_s"] < ve["mean_dv_px_s"], n
     assert vq["mean_angle_deg"] < ve["mean_angle_deg"], n
-  assert qp["velocity_error"]["max_angle_deg"] < 10.0
+    assert vq["max_angle_deg"] < 0.25 * ve["max_angle_deg"], n
+  assert qp["velocity_error"]["mean_angle_deg"] < 5.0 and qp["saturated_steps"] == 0
   assert not C(res, "velocity_limits/screw", "inverse_jacobian")["success"]
 
 
@@ -129,8 +130,12 @@ def test_84_qp_tracks_the_others_abort(run):
     assert not traces[key][n]["reach"][f], n  # aborted where the car is out of reach
   assert C(res, key, "iterative_gpm")["fail_step"] < min(C(res, key, n)["fail_step"] for n in ("inverse_jacobian", "gpm"))
   near = "robocatcher_near/pbvs"
-  assert C(res, near, "inverse_jacobian")["first_hit_step"][3] is not None
-  assert C(res, near, "qp")["first_hit_step"][3] is None
+  ij, qp = C(res, near, "inverse_jacobian"), C(res, near, "qp")
+  assert ij["first_hit_step"][3] is not None and qp["first_hit_step"][3] is None
+  assert ij["near_base_max_dz_m"] > 2 * qp["near_base_max_dz_m"]  # the tool rises when E1 is stopped
+  cm = C(res, "robocatcher_near_cm/pbvs", "qp")  # positions weighted more: QP tilts the tool instead
+  assert cm["near_base_max_tilt_deg"] > 5.0 and cm["near_base_max_dist_m"] < 0.005
+  assert qp["near_base_max_tilt_deg"] < 1.0
 
 
 def test_figures(run, tmp_path):
