@@ -213,7 +213,8 @@ class _State(NamedTuple):
   it: jax.Array  # () int32, iterations run
   opt: jax.Array  # () bool, z solves the proximal model: no target, no negative multiplier,
   #                 no violated bound
-  conv: jax.Array  # () bool, opt, and z solves the problem itself (see `_tests`)
+  conv: jax.Array  # () bool, converged: z solves the problem itself (see `_tests`); float32
+  #                  also: the last step, a proximal refinement, left f nearly unchanged
 
 
 class _Tol(NamedTuple):
@@ -236,7 +237,7 @@ def _kkt(p: _Problem, tol: _Tol, z, F, wl, wu):
 
 
 def _tests(p: _Problem, tol: _Tol, z, F, r, zbar, wl, wu, tl, tu):
-  r"""(opt, conv) of a state (see `_State`).
+  r"""(opt, certified, f) of a state (see `_State`).
 
   conv certifies the answer by weak duality: with g = F - eps (z - zbar) the gradient of
   f itself, every z in the box satisfies
@@ -248,7 +249,9 @@ def _tests(p: _Problem, tol: _Tol, z, F, r, zbar, wl, wu, tl, tu):
   infinite bound makes any other term infinite), and conv requires gap <= `TOL_GAP` f(z),
   or f(z) <= `TOL_GAP`^2 f(0) (as f* >= 0: a task realised to rounding). A test on the
   objective, not on the gradient: along a direction of curvature s^2 << eps the proximal
-  steps creep (rate s^2 / eps) while the objective has nothing left to gain.
+  steps creep (rate s^2 / eps) while the objective has nothing left to gain. The gradient
+  is known to dtol only, so in float32 `_step` also asks the last proximal step to have left f
+  nearly unchanged (a step that still halves f is followed by another; `_needs_settling`).
   """
   w = jnp.where
   _, _, neg, vlo, vhi = _kkt(p, tol, z, F, wl, wu)
@@ -258,7 +261,15 @@ def _tests(p: _Problem, tol: _Tol, z, F, r, zbar, wl, wu, tl, tu):
            jnp.maximum(w(g > 0, g * (z - p.lo), g * (z - p.hi)), 0.0))
   f = 0.5 * (la.dot(r, r) + la.dot(p.damp * z, z))
   done = (la.vsum(term) <= tol.gap * f) | (f <= tol.gap * tol.gap * 0.5 * la.dot(p.b, p.b))
-  return opt, opt & done
+  return opt, opt & done, f
+
+
+def _needs_settling(dtype) -> bool:
+  """float32 asks more of convergence than the certificate: its gradient is known to dtol only,
+  so a certificate can come while a proximal step still halves f (measured: objective gap up to
+  1.3e-4 f(0) on ill-conditioned problems without it, 8e-6 with it). float64 stops on the
+  certificate alone (a warm start at the solution takes 0-1 iterations)."""
+  return jnp.dtype(dtype).itemsize < 8
 
 
 def _step(p: _Problem, tol: _Tol, s: _State, run) -> _State:
@@ -321,7 +332,11 @@ def _step(p: _Problem, tol: _Tol, s: _State, run) -> _State:
   tl = w(e(run), tl & ~e(full), s.tl)
   tu = w(e(run), tu & ~e(full), s.tu)
   z, F, r, wl, wu, tl, tu = bar((z, F, r, wl, wu, tl, tu))
-  opt, conv = _tests(p, tol, z, F, r, zbar, wl, wu, tl, tu)
+  opt, certified, f = _tests(p, tol, z, F, r, zbar, wl, wu, tl, tu)
+  if _needs_settling(z.dtype):  # converged: certified after a refinement that no longer makes progress
+    f_old = 0.5 * (la.dot(s.r, s.r) + la.dot(p.damp * s.z, s.z))
+    certified = certified & refine & (f >= 0.5 * f_old)
+  conv = w(run, certified, s.conv)
   return _State(z, F, r, zbar, wl, wu, tl, tu, s.it + run.astype(jnp.int32), opt, conv)
 
 
@@ -367,7 +382,9 @@ def _init(A, b, lo, hi, w, eps, damping, al, au, warm: bool = True):
   dtol = TOL_FACTOR * meps * (e(sig * (sig * zscale + bnorm)) + p.damp * zbox)
   tol = _Tol(TOL_FACTOR * meps * scale, dtol, jnp.full(scale.shape, TOL_GAP[jnp.dtype(dt).name], dt))
   fz = jnp.zeros_like(wl0)
-  opt, conv = _tests(p, tol, z0, F0, r0, zc, wl0, wu0, fz, fz)
+  opt, conv, _ = _tests(p, tol, z0, F0, r0, zc, wl0, wu0, fz, fz)
+  if _needs_settling(z0.dtype):
+    conv = jnp.zeros_like(conv)
   s = _State(z0, F0, r0, zc, wl0, wu0, fz, fz, jnp.zeros(opt.shape, jnp.int32), opt, conv)
   return p, tol, s
 
@@ -574,7 +591,7 @@ def solve_box_lsq(A, b, lo, hi, weights=None, eps=DEFAULT_EPS, iters: int = DEFA
     x0: optional (n,) point for the non-finite fallback (the box point nearest to it).
     active0: optional warm start, a pair of (n,) bool masks (at_lower, at_upper), e.g.
       the previous control step's `info.at_lower, info.at_upper`; it changes the number of
-      iterations, not the answer.
+      iterations, not the objective (nor the point, where the minimiser is unique).
     damping: deliberate Tikhonov damping relative to ||W A||_F^2 (default 0: the problem
       as posed), e.g. 1e-6 for damped least squares (SPEC section 1's epsilon).
 

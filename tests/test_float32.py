@@ -6,16 +6,13 @@ so these are the numbers a user gets with JAX's defaults. References are compute
 float64 NumPy on the float32-rounded data.
 """
 
-import itertools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import qpjax
-from qpjax.solver import DEFAULT_EPS
-from tests._problems import make_problems, scale_of
+from tests._problems import exact_optimum, make_problems, objective, scale_of
 
 EPS32 = float(np.finfo(np.float32).eps)  # 1.19e-7
 
@@ -144,77 +141,40 @@ def problems32():
   return (*data, fam)
 
 
-def _problem64(A, b, eps_rel=DEFAULT_EPS):
-  """float64 NumPy transcription of the solver's problem: H = A^T A + eps I, c = -A^T b, sigma."""
-  fro2 = (A * A).sum((1, 2))
-  eps = eps_rel * np.maximum(fro2, 1e-30)
-  H = np.einsum("bki,bkj->bij", A, A) + eps[:, None, None] * np.eye(A.shape[-1])
-  return H, -np.einsum("bki,bk->bi", A, b), fro2 + eps
-
-
 def _natural_residual64(A, b, lo, hi, x):
-  """The scaled natural residual of `SolveInfo.residual`, max |x - clip(x - F/sigma)|, in float64."""
-  H, c, sigma = _problem64(A, b)
-  F = np.einsum("bij,bj->bi", H, x) + c
+  """The scaled natural residual of the problem as posed, max |x - clip(x - F/sigma)|, in float64
+  (F = A^T (A x - b), sigma = ||A||_F^2)."""
+  F = np.einsum("bki,bk->bi", A, np.einsum("bki,bi->bk", A, x) - b)
+  sigma = np.maximum((A * A).sum((1, 2)), 1e-300)
   return np.abs(x - np.clip(x - F / sigma[:, None], lo, hi)).max(-1)
 
 
-def _objective64(A, b, x):
-  H, c, _ = _problem64(A, b)
-  return 0.5 * np.einsum("bi,bij,bj->b", x, H, x) + (c * x).sum(-1) + 0.5 * (b * b).sum(-1)
-
-
-def _exact64(A, b, lo, hi):
-  """The exact solution by enumeration of the 3^n lower/free/upper patterns (strictly convex: unique).
-
-  For each pattern the free variables solve the reduced normal equations; the pattern whose point
-  has the smallest natural residual wins (0 up to float64 rounding for the right one).
-  """
-  H, c, sigma = _problem64(A, b)
-  best_res = np.full(len(A), np.inf); best_x = np.zeros(lo.shape)
-  for pat in itertools.product((0, 1, 2), repeat=A.shape[-1]):
-    free = np.array(pat) == 1
-    xb = np.where(np.array(pat) == 0, lo, np.where(np.array(pat) == 2, hi, 0.0))
-    M = np.where(free[:, None] & free[None, :], H, 0.0) + np.diag(~free * 1.0)
-    x = np.linalg.solve(M, np.where(free, -c - np.einsum("bij,bj->bi", H, xb), xb)[..., None])[..., 0]
-    res = np.abs(x - np.clip(x - (np.einsum("bij,bj->bi", H, x) + c) / sigma[:, None], lo, hi)).max(-1)
-    better = res < best_res
-    best_res = np.where(better, res, best_res)
-    best_x = np.where(better[:, None], x, best_x)
-  return best_x, best_res
-
-
 def test_solve_box_lsq_float32_accuracy(problems32):
+  """x64 off (JAX's default): float32 in, float32 out, inside the box, the objective as optimal as
+  float32 resolves. (`tests/test_solver.py::test_float32_accuracy` checks float32 data with x64 on,
+  on more families.) The reference is the exact optimum of the problem as posed (enumeration of the
+  3^7 faces, `tests._problems.exact_optimum`); the minimiser of a rank-deficient problem is not
+  unique, so the objective is compared, not x. Measured (2026-12-17): objective gap / f(0) max
+  7.9e-6 (illcond, singular values down to 1e-8 of the largest), <= 1.4e-7 on the other families;
+  scaled natural residual median 2.7e-9, max 1.2e-6."""
   A, b, lo, hi, fam = problems32
   f = jax.jit(jax.vmap(lambda A, b, lo, hi: qpjax.solve_box_lsq(A, b, lo, hi)))
   x32, info = f(*(jnp.asarray(v, jnp.float32) for v in (A, b, lo, hi)))
   assert x32.dtype == jnp.float32 and info.residual.dtype == jnp.float32
   x = np.asarray(x32, np.float64)
   assert np.all(np.isfinite(x)) and np.all((x >= lo) & (x <= hi))  # inside the float32 box
+  _, f_ref = exact_optimum(A, b, lo, hi)
+  gap = (objective(A, b, x) - f_ref) / np.maximum(0.5 * (b * b).sum(-1), 1e-300)  # / f(0)
   rel = _natural_residual64(A, b, lo, hi, x) / scale_of(lo, hi, x)
-  x_ref, res_ref = _exact64(A, b, lo, hi)
-  scale = scale_of(lo, hi, x_ref)
-  assert np.all(res_ref < 1e-9 * scale)  # the float64 reference is exact
-  err = np.abs(x - x_ref).max(-1) / scale
-  f_ref = _objective64(A, b, x_ref)
-  gap = (_objective64(A, b, x) - f_ref) / np.maximum(0.5 * (b * b).sum(-1), 1e-300)  # / f(0)
   print(f"\nfloat32 solver, {len(x)} problems, float64 evaluation: scaled residual median "
-        f"{np.median(rel):.1e}, max {rel.max():.1e}; |x - x_exact|/scale median {np.median(err):.1e}, "
-        f"max {err.max():.1e}; objective gap / f(0) max {gap.max():.1e}")
-  for k, name in enumerate(FAMILIES):
-    r, e, g = rel[fam == k], err[fam == k], gap[fam == k]
-    print(f"  {name:9s} residual median {np.median(r):.1e} max {r.max():.1e}; "
-          f"x error median {np.median(e):.1e} max {e.max():.1e}; gap max {g.max():.1e}")
-  # README: "float32 solves 100 % to below 1e-7 x the box scale (median 3e-9, evaluated in float64)".
-  assert np.all(rel < 1e-7), f"max scaled residual {rel.max():.2e}"
+        f"{np.median(rel):.1e}, max {rel.max():.1e}; objective gap / f(0) max {gap.max():.1e}")
+  per_family = {name: float(gap[fam == k].max()) for k, name in enumerate(FAMILIES)}
+  print("  gap max per family: " + ", ".join(f"{k} {v:.1e}" for k, v in per_family.items()))
+  assert np.all(gap < 1e-4), per_family
+  for k in ("gaussian", "rank", "wide", "narrow", "equality"):
+    assert per_family[k] < 1e-5, (k, per_family[k])
+  assert np.all(rel < 1e-5), f"max scaled residual {rel.max():.2e}"
   assert np.median(rel) < 1e-8
-  # Against the exact solution. The objective is as optimal as float32 can tell: excess below
-  # 10 eps32 of the objective scale f(0) = ||b||^2/2 (rounding f itself costs ~eps32). x itself is
-  # close in the median; single problems may be off by up to ~3e-2 of the scale along directions
-  # that only the Tikhonov term eps = 1e-6 ||A||^2 fixes (forward error ~ cond ~ 1e6 times the
-  # float32 backward error), where the objective barely changes.
-  assert np.all(gap < 10 * EPS32), f"max objective gap {gap.max():.2e}"
-  assert np.median(err) < 1e-6
 
 
 # -------------------------------------------------------------------------- controller

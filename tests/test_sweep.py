@@ -151,14 +151,20 @@ def sharded_run(tmp_path_factory, cache):
 
 
 def test_sharded_4_devices_equals_1(full_run, sharded_run):
-  """Chunks of 3 on 4 forced host devices (padded to 4, sharded) give the same per-episode results."""
+  """Chunks of 3 on 4 forced host devices (padded to 4, sharded) give the same per-episode results.
+
+  Integer and boolean metrics (success, crossings, hits, fallbacks) are identical; floats agree to rounding
+  amplified by the closed loop (1e-5 relative). They are not bit-identical since the solver works in staged
+  batches whose width follows the chunk (6 episodes on one device vs 1 per device here), and XLA's CPU
+  kernels round differently across batch widths (vector body vs remainder loop): measured 3e-7 relative on
+  the final feature error of unconverged episodes, 150 steps after the first difference."""
   assert json.loads((sharded_run / "timing.json").read_text())["_devices"]["count"] == 4
   assert len(os.listdir(sharded_run / "chunks" / "qp")) == 2
   for c in CTRLS.split(","):
     a, b = _merged(full_run, c), _merged(sharded_run, c)
     for k in a:
       if a[k].dtype.kind == "f":
-        np.testing.assert_allclose(a[k], b[k], rtol=1e-9, atol=1e-9, err_msg=f"{c}: {k}")
+        np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-9, err_msg=f"{c}: {k}")
       else:
         np.testing.assert_array_equal(a[k], b[k], err_msg=f"{c}: {k}")
 
@@ -303,7 +309,11 @@ def test_cli_config_file(tmp_path):
   p = tmp_path / "c.json"
   p.write_text(json.dumps(dict(episodes=7, steps=5, sampling=dict(noise_max=0.0))))
   a = sweep.parse_args(["--config", str(p), "--steps", "9", "--set", "latency_prob=0"])
-  assert a.episodes == 7 and a.steps == 9 and a.sampling == dict(noise_max=0.0, latency_prob=0.0)
+  # the default preset (mixture) is the base that the file and --set override
+  assert a.episodes == 7 and a.steps == 9 and a.preset == "mixture"
+  assert a.sampling == {**sampling.MIXTURE, "noise_max": 0.0, "latency_prob": 0.0}
+  a = sweep.parse_args(["--config", str(p), "--preset", "plain", "--set", "latency_prob=0"])
+  assert a.sampling == dict(noise_max=0.0, latency_prob=0.0)
   assert a.controllers == sweep.DEFAULTS["controllers"]
   with pytest.raises(SystemExit):
     sweep.parse_args(["--help"])
