@@ -124,7 +124,7 @@ class PolicyConfig:
                 near_limit_prob=self.near_limit_prob, target_std=self.target_std, lam=self.lam)
 
 
-GPU_PRESET = dict(batch=1024, T=150, iters=150, hidden=64, eval_episodes=4096, val_episodes=2048, eval_every=25)
+GPU_PRESET = dict(batch=1024, iters=150, hidden=64, eval_episodes=2048, val_episodes=1024, eval_every=25)
 STREAMS = dict(train=0, test=1, validation=2)  # episode streams of `make_sampler` (disjoint keys)
 
 
@@ -190,9 +190,10 @@ def damped_task(A, b, damping: float):
 
   Why: for a redundant task (m < n) the undamped box least squares has many minimisers whenever fewer than
   n - m joints are at a bound, and the derivative `qpjax.qp_control` returns then is not the derivative of
-  the command it returns (measured: off by 20-100 % against central differences even with no bound active;
-  see docs/policy_results.md). With the damping rows the minimiser is unique and the gradients match
-  finite differences."""
+  the command it returns (measured 2026-12-17 on random 4 x 7 problems with one or two joints at a bound:
+  off by a median 5-17 % against central differences, which are themselves erratic there; see
+  docs/policy_results.md). With the damping rows the minimiser is unique and the gradients match finite
+  differences (to ~1e-5 relative with a joint at a bound: the solver's derivative weight)."""
   n = A.shape[1]
   s = jnp.sqrt(damping * jnp.sum(A * A))
   return (jnp.concatenate([A, s * jnp.eye(n, dtype=A.dtype)]),
@@ -329,7 +330,8 @@ def episode_metrics(m, fac, cfg: PolicyConfig) -> dict:
   return dict(success=g(m.success), converged=g(m.converged), conv_time=g(m.conv_time),
               final_err=g(m.final_err), hit_steps=g(m.limit_hits).sum(-1), worst_crossing=worst,
               vel_viol=g(m.vel_violation).max(-1), acc_viol=g(m.acc_violation).max(-1),
-              nonfinite=g(m.nonfinite), fallbacks=g(m.fallbacks), constrained=(g(fac.block) >= 0) | (g(fac.near_limit) >= 0),
+              nonfinite=g(m.nonfinite), fallbacks=g(m.fallbacks),
+              constrained=(g(fac.block) >= 0) | (g(fac.near_limit) >= 0),
               start_err=g(fac.start_err))
 
 
@@ -360,10 +362,13 @@ def summarize(ep: dict, cfg: PolicyConfig) -> dict:
   return out
 
 
-def evaluate(step_fn, params, arm: int, batches, cfg: PolicyConfig) -> tuple[float, dict]:
-  """Held-out loss and per-episode metrics of one policy under one arm (batches: list of (Episode, Factors))."""
+def evaluate(step_fn, params, arm: int, batches, cfg: PolicyConfig, lam=None) -> tuple[float, dict]:
+  """Held-out loss and per-episode metrics of one policy under one arm (batches: list of (Episode, Factors));
+  `lam` replaces the episodes' IBVS gain (with the initial parameters, M = 0: classical IBVS at that gain)."""
   losses, eps = [], []
   for ep, fac in batches:
+    if lam is not None:
+      ep = dataclasses.replace(ep, lam=jnp.full_like(ep.lam, lam))
     (L, m), _ = step_fn(params, ep, fac.start_err, arm)
     losses.append(float(L))
     eps.append(episode_metrics(m, fac, cfg))
@@ -508,9 +513,10 @@ def device_name() -> str:
 
 def parse_args(argv=None):
   d = PolicyConfig()
+  examples = __doc__[__doc__.index("    python -m experiments.policy --help"):__doc__.index("Outputs (--out")]
   p = argparse.ArgumentParser(prog="python -m experiments.policy", description=__doc__.split("\n\n")[0],
-                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-  p.add_argument("--plant", choices=PLANTS, default=d.plant)
+                              epilog="examples:\n" + examples, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--plant", choices=PLANTS, default=d.plant, help="plant (default %(default)s)")
   p.add_argument("--gpu", action="store_true",
                  help=f"GPU preset {GPU_PRESET} (explicit flags still win)")
   p.add_argument("--batch", type=int, help=f"episodes per gradient step (default {d.batch})")
@@ -518,27 +524,36 @@ def parse_args(argv=None):
   p.add_argument("--iters", type=int, help=f"adam steps per arm (default {d.iters})")
   p.add_argument("--lr", type=float, help=f"adam learning rate (default {d.lr})")
   p.add_argument("--hidden", type=int, help=f"MLP width (default {d.hidden})")
-  p.add_argument("--depth", type=int, default=d.depth, help="hidden layers")
-  p.add_argument("--lam", type=float, default=d.lam, help="base IBVS gain [1/s]")
-  p.add_argument("--substeps", type=int, default=d.n_substeps, help="dynamic plant: physics steps per period")
+  p.add_argument("--depth", type=int, default=d.depth, help="hidden layers (default %(default)s)")
+  p.add_argument("--lam", type=float, default=d.lam, help="base IBVS gain [1/s] (default %(default)s)")
+  p.add_argument("--substeps", type=int, default=d.n_substeps,
+                 help="dynamic plant: physics steps per period (default %(default)s)")
   p.add_argument("--servo", choices=SERVOS, default=d.servo,
-                 help="dynamic plant: the layer's lag-aware keywords from envs.dynamics.servo_lag_model, or none")
-  p.add_argument("--block-prob", type=float, default=d.block_prob, help="probability of a blocking limit")
-  p.add_argument("--target-std", type=float, default=d.target_std, help="target spread [rad]")
+                 help="dynamic plant: the layer's lag-aware keywords from envs.dynamics.servo_lag_model, or none "
+                      "(default %(default)s)")
+  p.add_argument("--block-prob", type=float, default=d.block_prob,
+                 help="probability of a blocking limit (default %(default)s)")
+  p.add_argument("--target-std", type=float, default=d.target_std, help="target spread [rad] (default %(default)s)")
   p.add_argument("--eval-episodes", type=int, help=f"held-out test episodes (default {d.eval_episodes})")
   p.add_argument("--val-episodes", type=int, help=f"validation episodes (default {d.val_episodes})")
   p.add_argument("--eval-every", type=int, help=f"validation every N steps, 0 = end only (default {d.eval_every})")
-  p.add_argument("--arms", default=",".join(ARMS), help="comma-separated subset of " + ",".join(ARMS))
+  p.add_argument("--arms", default=",".join(ARMS),
+                 help="comma-separated subset of " + ",".join(ARMS) + " (default all)")
+  p.add_argument("--ref-gains", type=lambda x: [float(v) for v in x.split(",") if v], default=[2.0, 8.0],
+                 metavar="L1,L2",
+                 help="test rows without learning: classical IBVS at these gains through every arm (default 2,8)")
   p.add_argument("--max-train-s", type=float, default=0.0,
-                 help="stop training (all arms at the same step) after this many seconds; 0 = no limit")
+                 help="stop training (all arms at the same step) after this many seconds; 0 = no limit (default)")
   p.add_argument("--no-remat", action="store_true", help="no jax.checkpoint (more memory)")
   p.add_argument("--no-fast-compile", action="store_true", help="full XLA optimisation (slower compile)")
   p.add_argument("--float64", action="store_true", help="double precision (default float32)")
-  p.add_argument("--seed", type=int, default=d.seed)
+  p.add_argument("--seed", type=int, default=d.seed, help="episodes and initial parameters (default %(default)s)")
   p.add_argument("--out", help="output folder (default results/policy/<plant>)")
   p.add_argument("--fig", default="", help="also copy the learning-curve PNG here (e.g. docs/figures/policy_*.png)")
   p.add_argument("--cache-dir", default=os.path.expanduser("~/.cache/qpjax/xla"),
-                 help="persistent compilation cache ('' = off)")
+                 help="persistent compilation cache ('' = off; default %(default)s)")
+  p.add_argument("--replot", metavar="POLICY_JSON", default="",
+                 help="only rebuild table.md and the PNG (next to the JSON, and --fig) from a policy.json")
   p.add_argument("--quiet", action="store_true")
   a = p.parse_args(argv)
   arms = tuple(x for x in a.arms.split(",") if x)
@@ -559,8 +574,42 @@ def parse_args(argv=None):
   return a, cfg, arms
 
 
+def _title(d: dict) -> str:
+  c, t = d["config"], d["timing"]
+  return (f"{c['plant']} plant, B={c['batch']} episodes/step, T={c['T']}, {d['iterations_done']} adam steps "
+          f"(lr {c['lr']}), {d['validation_episodes']} validation episodes; {t['device']}, {t['dtype']}, {t['date']}")
+
+
+def write_figure(d: dict, path: str, copy_to: str = "") -> None:
+  """The learning-curve PNG of a run's dict (as written to policy.json); skipped with a warning without
+  matplotlib (rebuild it elsewhere with --replot)."""
+  try:
+    _plot(path, d["history"], d["validation_curve"], _title(d))
+  except ImportError as e:
+    print(f"warning: no figure ({e}); make it with --replot {os.path.join(os.path.dirname(path), 'policy.json')}")
+    return
+  if copy_to:
+    os.makedirs(os.path.dirname(copy_to) or ".", exist_ok=True)
+    shutil.copyfile(path, copy_to)
+
+
+def replot(path: str, fig: str = "") -> str:
+  """Rebuild table.md and policy.png next to a policy.json (and copy the PNG to `fig`); returns the table."""
+  with open(path) as f:
+    d = json.load(f)
+  out = os.path.dirname(path) or "."
+  tab = table(d["heldout"], d["config"]["plant"])
+  with open(os.path.join(out, "table.md"), "w") as f:
+    f.write(tab + "\n")
+  write_figure(d, os.path.join(out, "policy.png"), fig)
+  return tab
+
+
 def main(argv=None):
   a, cfg, arms = parse_args(argv)
+  if a.replot:
+    print(replot(a.replot, a.fig))
+    return None
   jax.config.update("jax_enable_x64", a.float64)
   if a.cache_dir:
     jax.config.update("jax_compilation_cache_dir", a.cache_dir)
@@ -594,12 +643,14 @@ def main(argv=None):
              progress=not a.quiet)
   t0 = time.time()
   results, per_episode = {}, {}
-  runs = [(f"{x}", tr["params"][x], x) for x in arms]
-  runs += [(f"{x} [best validation, step {tr['best'][x]['iter']}]", tr["best"][x]["params"], x) for x in arms]
+  runs = [(f"{x}", tr["params"][x], x, None) for x in arms]
+  runs += [(f"{x} [best validation, step {tr['best'][x]['iter']}]", tr["best"][x]["params"], x, None) for x in arms]
   if "layer" in arms:
-    runs += [(f"{x} [best validation] -> layer", tr["best"][x]["params"], "layer") for x in arms if x != "layer"]
-  for name, par, deployed in tqdm_or_list(runs, "test", a.quiet):
-    L, ep = evaluate(step_fn, par, ARMS.index(deployed), test, cfg)
+    runs += [(f"{x} [best validation] -> layer", tr["best"][x]["params"], "layer", None) for x in arms if x != "layer"]
+  for gain in a.ref_gains:  # no learning: the initial parameters (M = 0) are classical IBVS at this gain
+    runs += [(f"IBVS lam={gain:g} (no learning) -> {x}", params0, x, gain) for x in arms]
+  for name, par, deployed, gain in tqdm_or_list(runs, "test", a.quiet):
+    L, ep = evaluate(step_fn, par, ARMS.index(deployed), test, cfg, lam=gain)
     results[name] = dict(loss=L, **summarize(ep, cfg))
     per_episode[name] = {k: v.tolist() for k, v in ep.items()
                          if k in ("success", "conv_time", "worst_crossing", "hit_steps", "vel_viol", "constrained")}
@@ -624,13 +675,7 @@ def main(argv=None):
     json.dump(outd, f, indent=1)
   with open(os.path.join(out, "table.md"), "w") as f:
     f.write(tab + "\n")
-  fig = os.path.join(out, "policy.png")
-  _plot(fig, tr["history"], tr["curve"],
-        f"{cfg.plant} plant, B={cfg.batch} episodes/step, T={cfg.T}, {tr['iterations_done']} adam steps (lr {cfg.lr}), "
-        f"{len(val) * cfg.batch} validation episodes; {dev}, {timing['dtype']}")
-  if a.fig:
-    os.makedirs(os.path.dirname(a.fig) or ".", exist_ok=True)
-    shutil.copyfile(fig, a.fig)
+  write_figure(outd, os.path.join(out, "policy.png"), a.fig)
   print(tab)
   print(json.dumps(timing))
   return outd

@@ -127,6 +127,43 @@ def test_arms_agree_when_no_limit_can_act(setup):
       np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-9)
 
 
+def test_damped_layer_gradient_on_redundant_tasks():
+  """The layer's damping rows (`damped_task`) make the derivative of qp_control right on redundant tasks
+  (m = 4 < n = 7) with 0-3 joints at a bound, where the minimiser of the undamped problem is not unique:
+  d/dt of w . qd(A + t dA, b + t db) vs central differences on 64 random problems.
+
+  Not to rounding: the solver's derivative uses a proximal weight ~sqrt(eps_mach) (qpjax/solver.py,
+  `_final`), which biases it by ~weight / s^2 on the free face. Measured 2026-12-17 (400 problems, seed 0):
+  error <= 5e-7 relative with no joint at a bound, up to 2e-5 absolute (values O(0.1-10)) with a joint at a
+  bound, where central differences with steps 1e-4 ... 1e-6 agree among themselves to ~1e-7, so the
+  difference is the derivative's. Undamped: median 5-17 % off (docs/policy_results.md)."""
+  import qpjax
+  n, m, h = 7, 4, 0.01
+  lim = qpjax.JointLimits(q_min=-2.9 * jnp.ones(n), q_max=2.9 * jnp.ones(n), v_max=jnp.ones(n),
+                          a_max=1000.0 * jnp.ones(n))
+
+  def f(t, A, dA, b, db, w):
+    Ad, bd = policy.damped_task(A + t * dA, b + t * db, CFG.damping)
+    qd, info = qpjax.qp_control(lim, jnp.zeros(n), jnp.zeros(n), Ad, bd, h)
+    return jnp.sum(w * qd), jnp.sum(info.at_lower) + jnp.sum(info.at_upper)
+
+  def check(A, dA, b, db, w, e=1e-5):
+    g = jax.grad(lambda t: f(t, A, dA, b, db, w)[0])(0.0)
+    fd = (f(e, A, dA, b, db, w)[0] - f(-e, A, dA, b, db, w)[0]) / (2 * e)
+    return g, fd, f(0.0, A, dA, b, db, w)[1]
+
+  rng = np.random.default_rng(1)
+  N = 64
+  args = [rng.standard_normal((N, m, n)), rng.standard_normal((N, m, n)),
+          rng.standard_normal((N, m)) * rng.uniform(0.3, 2.0, (N, 1)), rng.standard_normal((N, m)),
+          rng.standard_normal((N, n))]
+  g, fd, nb = jax.jit(jax.vmap(check))(*[jnp.asarray(x) for x in args])
+  assert np.sum((nb >= 1) & (nb <= 2)) >= 5  # the cases the undamped derivative gets wrong are covered
+  np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-4)
+  free = np.asarray(nb) == 0
+  np.testing.assert_allclose(g[free], fd[free], rtol=1e-6, atol=1e-8)  # no bound: to FD accuracy
+
+
 def test_sampler_is_deterministic_and_streams_differ(setup):
   _, ep, fac, _, _, sample = setup
   ep2, _ = sample(0, 0)
