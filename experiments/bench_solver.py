@@ -1,16 +1,31 @@
-"""Benchmark of qpjax.solve_box_lsq: throughput and accuracy on random box least squares.
+"""Benchmark of qpjax.solve_box_lsq: latency, throughput and accuracy against peers.
 
 Usage (CPU defaults; writes results/bench_solver/{table.md,results.json}):
   python -m experiments.bench_solver
-On a GPU (float32 and float64, up to 4M problems):
-  python -m experiments.bench_solver --sizes 1,16384,1048576,4194304 --iters 8,16,28 \
-      --peer-max-batch 1048576 --out results/bench_solver_gpu
+On one GPU (float32 and float64, batches of 1M and 4M; see docs/bench_solver_gpu.md):
+  python -m experiments.bench_solver --sizes 1048576,4194304 --peer-max-batch 1048576 \\
+      --latency-reps 200 --control-episodes 0 --out results/bench_solver_gpu
 
-Random box least-squares problem families (numpy, seeded).
+Sections (every peer is measured in the same run, on the same problems):
+1. latency, one robot (n = 7, m = 4), float64: jitted calls from numpy inputs, median and p99 of
+   single calls: a trivial jitted function (the floor of a jitted call), `solve_box_lsq`,
+   `qp_control` cold and warm (the previous call's active set passed back as `active0`), and
+   daqp's C solver through its Python API on the same box problem.
+2. throughput: vmapped `solve_box_lsq` at batch sizes `--sizes`, float64 and float32, against a
+   Python loop over daqp (CPU), qpax (interior point, vmap) and jaxopt's BoxCDQP (vmap).
+3. accuracy: every solver on `--acc-per-m` problems per m = 2..6 (mixed families, finite
+   boxes), against the exact optimum of the problem as posed (`tests._problems.exact_optimum`,
+   enumeration of the box's faces): the relative excess objective (f - f*) / max(f*, 1e-12 f(0));
+   'ok' = below 1e-9 (float64) or 1e-4 (float32: evaluated in float64 on the float32-rounded
+   data against that data's optimum).
+4. control loop: the iterations `qp_control` needs on the sweep's own problems (the IBVS scene,
+   `envs.sampling` episodes, kinematic plant; the step of `envs.runner.run_episode`), cold and warm
+   started from the previous step's active set.
 
-Families (SPEC section 4): Gaussian A, rank-deficient A, ill-conditioned A (condition
-number 10^U(0, 8)); m = 2..6 rows, n = 7 variables; narrow or wide boxes, asymmetric
-boxes not containing 0, a few lo == hi and a few infinite bounds; b reachable or not.
+Problem families (SPEC section 4): Gaussian A, rank-deficient A, ill-conditioned A (condition
+number 10^U(0, 8)); m rows, n = 7 variables; narrow or wide boxes, asymmetric boxes not
+containing 0, a few lo == hi and (throughput problems only) a few infinite bounds; b reachable
+or not.
 """
 
 from __future__ import annotations
@@ -21,9 +36,10 @@ FAMILIES = ("gaussian", "rankdef", "illcond")
 
 
 def make_problems(rng: np.random.Generator, count: int, m: int, n: int = 7,
-                  family: str = "mixed"):
+                  family: str = "mixed", p_inf: float = 0.03):
   """`count` problems with m rows: dict of float64 arrays A (count, m, n), b (count, m),
-  lo, hi (count, n) and the family index (count,) into FAMILIES."""
+  lo, hi (count, n) and the family index (count,) into FAMILIES. A bound is infinite with
+  probability p_inf."""
   fam = (rng.integers(0, len(FAMILIES), count) if family == "mixed"
          else np.full(count, FAMILIES.index(family)))
   A = rng.standard_normal((count, m, n))
@@ -49,32 +65,14 @@ def make_problems(rng: np.random.Generator, count: int, m: int, n: int = 7,
   hi = centre + width
   eq = rng.random((count, n)) < 0.04
   hi = np.where(eq, lo, hi)
-  lo = np.where(rng.random((count, n)) < 0.03, -np.inf, lo)
-  hi = np.where(rng.random((count, n)) < 0.03, np.inf, hi)
+  lo = np.where(rng.random((count, n)) < p_inf, -np.inf, lo)
+  hi = np.where(rng.random((count, n)) < p_inf, np.inf, hi)
   # b = A x* (+ noise) with x* a few box widths out, so several bounds are active
   xs = rng.standard_normal((count, n)) * width * 10.0 ** rng.uniform(-0.5, 1, (count, 1))
   b = np.einsum("bij,bj->bi", A, xs)
   noisy = rng.random(count) < 0.5
   b = b + noisy[:, None] * rng.standard_normal((count, m)) * np.abs(b).mean(1, keepdims=True)
   return dict(A=A, b=b, lo=lo, hi=hi, family=fam)
-
-
-def box_scale(lo, hi):
-  """max finite |lo|, |hi| per problem (the unit of the success threshold)."""
-  v = np.concatenate([lo, hi], axis=-1)
-  v = np.where(np.isfinite(v), np.abs(v), 0.0)
-  return np.maximum(v.max(-1), 1e-30)
-
-
-def residual64(A, b, lo, hi, x, eps=1e-6):
-  """Scaled natural residual (SolveInfo.residual) evaluated in float64, numpy, batched."""
-  A = np.asarray(A, np.float64); b = np.asarray(b, np.float64); x = np.asarray(x, np.float64)
-  fro2 = np.sum(A * A, axis=(1, 2))
-  e = eps * np.maximum(fro2, 1e-30)
-  sigma = fro2 + e
-  F = np.einsum("bij,bi->bj", A, np.einsum("bij,bj->bi", A, x) - b) + e[:, None] * x
-  nat = x - np.clip(x - F / sigma[:, None], lo, hi)
-  return np.abs(nat).max(-1)
 
 
 # ---------------------------------------------------------------------------
@@ -100,8 +98,9 @@ def _device_name(jax):
   return d.device_kind
 
 
-def _time(f, args, repeats, budget_s=20.0):
-  """Best wall time of f(*args) over repeats (after one compile call) and the compile time."""
+def _best(f, args, repeats, budget_s=30.0):
+  """Best wall time of f(*args) over `repeats` calls (after one compile call), and the compile
+  time. The best, not the mean: the machine may be shared."""
   import jax
   t = time.perf_counter(); jax.block_until_ready(f(*args)); tc = time.perf_counter() - t
   best = float("inf"); t_all = time.perf_counter()
@@ -112,43 +111,43 @@ def _time(f, args, repeats, budget_s=20.0):
   return best, tc
 
 
-def _limits_and_state(rng, B, n, dt):
-  import jax.numpy as jnp
-  import qpjax
-  qmax = rng.uniform(1.0, 3.0, (B, n))
-  lim = qpjax.JointLimits(q_min=jnp.asarray(-qmax, dt), q_max=jnp.asarray(qmax, dt),
-                          v_max=jnp.asarray(rng.uniform(0.5, 2.0, (B, n)), dt),
-                          a_max=jnp.asarray(rng.uniform(5.0, 20.0, (B, n)), dt))
-  q = jnp.asarray(rng.uniform(-1, 1, (B, n)) * qmax, dt)
-  qd = jnp.asarray(rng.uniform(-0.5, 0.5, (B, n)), dt)
-  return lim, q, qd
+def _latency(calls: dict, reps: int) -> dict:
+  """name -> (median, p99) in us of single calls, the calls interleaved round-robin (so that
+  a load change on a shared machine hits every row alike). Each call is `fn(i)` -> host."""
+  for fn in calls.values():
+    fn(0)
+  ts = {k: np.empty(reps) for k in calls}
+  for i in range(reps):
+    for k, fn in calls.items():
+      t = time.perf_counter(); fn(i); ts[k][i] = time.perf_counter() - t
+  return {k: (float(np.median(v) * 1e6), float(np.quantile(v, 0.99) * 1e6)) for k, v in ts.items()}
 
 
-def _peer_solvers(dt, eps):
-  """name -> batched numpy solver(A, b, lo, hi) for the installed peers."""
+def _daqp_solve(daqp, A, b, lo, hi):
+  """daqp (C, through its Python API) on min 1/2||Ax - b||^2, lo <= x <= hi (H = A^T A; daqp
+  regularises a singular H by proximal iterations, its default eps_prox < 0)."""
+  H = A.T @ A
+  x, *_ = daqp.solve(H, -(A.T @ b), np.zeros((0, A.shape[1])), np.clip(hi, -1e30, 1e30),
+                     np.clip(lo, -1e30, 1e30), np.zeros(A.shape[1], dtype=np.intc))
+  return np.clip(x, lo, hi)  # daqp's bounds hold to its primal_tol
+
+
+def _peer_solvers(dt):
+  """name -> (kind, batched solver(A, b, lo, hi)) for the installed peers, all on the problem
+  as posed (a 1e-12 ||A||_F^2 Tikhonov term where a solver needs a positive definite H)."""
   import jax
   import jax.numpy as jnp
   peers = {}
 
   def qp_data(A, b):
-    fro2 = jnp.sum(A * A)
-    H = A.T @ A + eps * jnp.maximum(fro2, 1e-30) * jnp.eye(A.shape[1], dtype=A.dtype)
+    H = A.T @ A + 1e-12 * jnp.maximum(jnp.sum(A * A), 1e-30) * jnp.eye(A.shape[1], dtype=A.dtype)
     return H, -(A.T @ b)
 
   try:
     import daqp
-    import ctypes  # noqa: F401
 
     def daqp_loop(A, b, lo, hi):
-      out = np.zeros(lo.shape)
-      for k in range(A.shape[0]):
-        fro2 = np.sum(A[k] * A[k])
-        H = A[k].T @ A[k] + eps * max(fro2, 1e-30) * np.eye(A.shape[2])
-        f = -(A[k].T @ b[k])
-        x, *_ = daqp.solve(H, f, np.zeros((0, A.shape[2])), np.clip(hi[k], -1e30, 1e30),
-                           np.clip(lo[k], -1e30, 1e30), np.zeros(A.shape[2], dtype=np.intc))
-        out[k] = np.clip(x, lo[k], hi[k])  # daqp's bounds hold to its primal_tol
-      return out
+      return np.stack([_daqp_solve(daqp, A[k], b[k], lo[k], hi[k]) for k in range(A.shape[0])])
     peers["daqp (C, Python loop)"] = ("loop", daqp_loop)
   except ImportError:
     pass
@@ -182,20 +181,80 @@ def _peer_solvers(dt, eps):
   return peers
 
 
+def control_loop(episodes: int, steps: int, seed: int = 0) -> dict:
+  """Iterations of `qp_control` on the sweep's problems, cold and warm started.
+
+  The step of `envs.runner.run_episode` on the kinematic plant (feature noise included, no
+  latency), `envs.sampling` episodes of the default sweep configuration; at every step the
+  same problem is solved cold and warm (active0 = the previous step's warm answer's active set)
+  and the plant follows the warm command.
+  """
+  import jax
+  import jax.numpy as jnp
+  import qpjax
+  from envs import ibvs, plants, robots, sampling
+  from envs.plants import PlantParams
+
+  scene = ibvs.make_ibvs_scene(robots.load_pa10())
+  cfg = sampling.make_config()
+  eps_b, _ = sampling.sample_episodes(scene, cfg, jax.random.PRNGKey(seed), jnp.arange(episodes))
+  plant = plants.kinematic_plant("ramp")
+  n = scene.robot.n
+
+  def episode(ep):
+    params = PlantParams(limits=ep.true_limits, payload=ep.payload)
+
+    def step(c, _):
+      pstate, qd_cmd, key, al, au = c
+      obs = ibvs.observe(scene, pstate.q)
+      key, sub = jax.random.split(key)
+      s_meas = obs.s + ep.noise_std * jax.random.normal(sub, obs.s.shape, dtype=obs.s.dtype)
+      A, b = ibvs.task(scene, obs, ep.s_star, s=s_meas, Z_est=obs.Z * ep.depth_scale,
+                       f_est=scene.f * ep.focal_scale, lam=ep.lam)
+      qc, ic = qpjax.qp_control(ep.limits, pstate.q, qd_cmd, A, b, ep.h)
+      qw, iw = qpjax.qp_control(ep.limits, pstate.q, qd_cmd, A, b, ep.h, active0=(al, au))
+      pstate, _ = plant.step(pstate, qw, ep.h, params)
+      same_set = jnp.all(iw.at_lower == al) & jnp.all(iw.at_upper == au)
+      rel = jnp.max(jnp.abs(qw - qc)) / jnp.maximum(jnp.max(jnp.abs(qc)), 1e-30)
+      dobj = (iw.objective - ic.objective) / jnp.maximum(ic.objective + 1e-12 * 0.5 * jnp.sum(b * b), 1e-300)
+      cap = qpjax.solver.DEFAULT_ITERS  # ControlInfo has no converged flag: below the cap
+      out = (ic.iterations, iw.iterations, same_set, rel, dobj,
+             (ic.iterations < cap) & (iw.iterations < cap), jnp.sum(iw.at_lower | iw.at_upper))
+      return (pstate, qw, key, iw.at_lower, iw.at_upper), out
+
+    z = jnp.zeros(n, bool)
+    c0 = (plant.init(ep.q0, params), jnp.zeros(n), ep.key, z, z)
+    return jax.lax.scan(step, c0, None, length=steps)[1]
+
+  t = time.perf_counter()
+  it_c, it_w, same, rel, dobj, conv, nact = jax.tree.map(
+      np.asarray, jax.jit(jax.vmap(episode))(eps_b))
+  wall = time.perf_counter() - t
+  q = lambda v: {"mean": float(v.mean()), "p50": float(np.median(v)), "p99": float(np.quantile(v, 0.99)),
+                 "max": float(v.max())}
+  return dict(episodes=episodes, steps=steps, cold=q(it_c), warm=q(it_w),
+              active_set_unchanged=float(same.mean()), steps_with_active_bounds=float((nact > 0).mean()),
+              warm_vs_cold_max_rel_diff=float(rel.max()), warm_vs_cold_objective=float(dobj.max()),
+              converged=float(conv.mean()), wall_s=wall)
+
+
 def main(argv=None):
-  ap = argparse.ArgumentParser(description=__doc__.split("\n")[0] + " Throughput and accuracy of "
-                               "qpjax.solve_box_lsq (and qp_control) against peers.")
-  ap.add_argument("--sizes", default="1,1024,16384",
-                  help="comma-separated batch sizes (GPU: e.g. 1,16384,1048576,4194304)")
+  ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  ap.add_argument("--sizes", default="1024,16384", help="comma-separated batch sizes")
   ap.add_argument("--dtypes", default="float64,float32")
-  ap.add_argument("--iters", default="28", help="comma-separated iteration counts")
-  ap.add_argument("--m", type=int, default=4, help="task rows of the throughput problems")
-  ap.add_argument("--acc-per-m", type=int, default=400,
-                  help="accuracy problems per m = 2..6 (mixed families)")
-  ap.add_argument("--repeats", type=int, default=3)
-  ap.add_argument("--peers", default="auto", help="'auto' (installed ones), 'none'")
+  ap.add_argument("--iters", type=int, default=None, help="iteration cap (default: DEFAULT_ITERS)")
+  ap.add_argument("--m", type=int, default=4, help="task rows of the throughput and latency problems")
+  ap.add_argument("--acc-per-m", type=int, default=300,
+                  help="accuracy problems per m = 2..6 (mixed families, finite boxes)")
+  ap.add_argument("--repeats", type=int, default=5, help="throughput: best of this many calls")
+  ap.add_argument("--latency-reps", type=int, default=3000, help="single calls per latency row")
+  ap.add_argument("--peers", default="auto", help="'auto' (the installed ones), 'none'")
   ap.add_argument("--peer-max-batch", type=int, default=16384,
-                  help="largest batch timed for jax peers (daqp loop: 2000, rate extrapolated)")
+                  help="largest batch timed for the jax peers (daqp loop: 2000 problems, rate)")
+  ap.add_argument("--stages", default="default",
+                  help="'default' (qpjax.solver.STAGES) or 'single' (no straggler compaction)")
+  ap.add_argument("--control-episodes", type=int, default=64, help="control-loop episodes (0: skip)")
+  ap.add_argument("--control-steps", type=int, default=150)
   ap.add_argument("--out", default="results/bench_solver")
   ap.add_argument("--seed", type=int, default=0)
   args = ap.parse_args(argv)
@@ -205,101 +264,168 @@ def main(argv=None):
   import jax.numpy as jnp
   from tqdm import tqdm
   import qpjax
-  from qpjax.solver import DEFAULT_EPS
+  from qpjax import solver
+  from tests._problems import exact_optimum, objective_error
 
-  sizes = [int(s) for s in args.sizes.split(",")]
-  dtypes = args.dtypes.split(",")
-  iters_list = [int(s) for s in args.iters.split(",")]
+  if args.stages == "single":
+    solver.STAGES = ((None, 1),)
+  K = solver.DEFAULT_ITERS if args.iters is None else args.iters
+  sizes = [int(s) for s in args.sizes.split(",") if s]
+  dtypes = [d for d in args.dtypes.split(",") if d]
   n = 7
   rng = np.random.default_rng(args.seed)
-  acc_sets = [make_problems(rng, args.acc_per_m, m) for m in range(2, 7)]
-  thr = make_problems(rng, max(sizes), args.m)
-  lim_state = {}
-  rows = []
+  results = dict(latency={}, throughput=[], accuracy={}, control=None)
+  peers = {} if args.peers == "none" else _peer_solvers(np.float64)
+
+  # 1. latency ---------------------------------------------------------------
+  if args.latency_reps:
+    P = make_problems(np.random.default_rng(args.seed + 1), 64, args.m, p_inf=0.0)
+    lim = qpjax.JointLimits(q_min=-2 * np.ones(n), q_max=2 * np.ones(n), v_max=np.full(n, 1.5),
+                            a_max=np.array([5, 5, 10, 10, 30, 30, 30.0]))
+    qs = np.random.default_rng(2).uniform(-2.0, 2.0, (64, n))
+    qps = np.random.default_rng(3).uniform(-1.0, 1.0, (64, n))
+    bs = 0.5 * P["b"] / np.maximum(np.abs(P["b"]).max(1, keepdims=True), 1e-30)
+    triv = jax.jit(lambda A, b, lo, hi: lo + hi)
+    solve1 = jax.jit(lambda A, b, lo, hi: qpjax.solve_box_lsq(A, b, lo, hi, iters=K)[0])
+    ctl = jax.jit(lambda q, qd, A, b: qpjax.qp_control(lim, q, qd, A, b, 0.01, iters=K))
+    ctl_x = jax.jit(lambda q, qd, A, b: qpjax.qp_control(lim, q, qd, A, b, 0.01, iters=K)[0])
+    ctl_w = jax.jit(lambda q, qd, A, b, al, au: qpjax.qp_control(
+        lim, q, qd, A, b, 0.01, iters=K, active0=(al, au)))
+    # a control loop: q drifts a little from step to step, qd_prev is the last command
+    seq_q = 1.9 * np.tanh(qs[0] + 0.01 * np.cumsum(np.random.default_rng(4).standard_normal((256, n)), 0))
+    seq_b = 3 * bs[0] / np.maximum(np.abs(bs[0]).max(), 1e-30)  # a task that hits limits
+    cold = {"qd": np.zeros(n)}
+    warm = {"qd": np.zeros(n), "al": np.zeros(n, bool), "au": np.zeros(n, bool)}
+
+    def warm_call(i):
+      qd, info = ctl_w(seq_q[i % 256], warm["qd"], P["A"][0], seq_b, warm["al"], warm["au"])
+      warm["qd"], warm["al"], warm["au"] = (np.asarray(qd), np.asarray(info.at_lower),
+                                            np.asarray(info.at_upper))
+      return warm["qd"]
+
+    def cold_seq(i):
+      cold["qd"] = np.asarray(ctl_x(seq_q[i % 256], cold["qd"], P["A"][0], seq_b))
+      return cold["qd"]
+
+    calls = {
+        "trivial jitted function (floor)": lambda i: np.asarray(triv(P["A"][i % 64], P["b"][i % 64], P["lo"][i % 64], P["hi"][i % 64])),
+        "solve_box_lsq": lambda i: np.asarray(solve1(P["A"][i % 64], P["b"][i % 64], P["lo"][i % 64], P["hi"][i % 64])),
+        "qp_control (qd only)": lambda i: np.asarray(ctl_x(qs[i % 64], qps[i % 64], P["A"][i % 64], bs[i % 64])),
+        "qp_control (qd and info)": lambda i: jax.tree.map(np.asarray, ctl(qs[i % 64], qps[i % 64], P["A"][i % 64], bs[i % 64])),
+        "qp_control, control-loop sequence, cold": cold_seq,
+        "qp_control, control-loop sequence, warm": warm_call,
+    }
+    if "daqp (C, Python loop)" in peers:
+      import daqp
+      calls["daqp (C, Python API), same box problem"] = lambda i: _daqp_solve(
+          daqp, P["A"][i % 64], P["b"][i % 64], P["lo"][i % 64], P["hi"][i % 64])
+    results["latency"] = _latency(calls, args.latency_reps)
+
+  # 3. accuracy sets (finite boxes: the enumeration needs them) ----------------
+  acc = [make_problems(rng, args.acc_per_m, m, p_inf=0.0) for m in range(2, 7)]
+  refs = {}
+  for d in dtypes:
+    data = [{k: (P[k].astype(d).astype(np.float64) if k != "family" else P[k]) for k in P} for P in acc]
+    refs[d] = (data, [exact_optimum(P["A"], P["b"], P["lo"], P["hi"])[1] for P in data])
   tol = {"float64": 1e-9, "float32": 1e-4}
 
-  def accuracy(solve_np, dt):
-    rs = []
-    for P in acc_sets:
-      x = np.asarray(solve_np(*[P[k].astype(dt) for k in ("A", "b", "lo", "hi")]), np.float64)
-      r = residual64(P["A"].astype(dt), P["b"].astype(dt), P["lo"].astype(dt), P["hi"].astype(dt), x)
-      r = r / box_scale(P["lo"], P["hi"])
-      inbox = (x >= P["lo"].astype(dt)) & (x <= P["hi"].astype(dt)) & np.isfinite(x)
-      rs.append(np.where(inbox.all(1), r, np.inf))
-    r = np.concatenate(rs)
-    return r
+  def accuracy(solve_np, d):
+    data, f_refs = refs[d]
+    errs = []
+    for P, f_ref in zip(data, f_refs):
+      x = np.asarray(solve_np(*[P[k].astype(d) for k in ("A", "b", "lo", "hi")]), np.float64)
+      inbox = np.all((x >= P["lo"]) & (x <= P["hi"]) & np.isfinite(x), 1)
+      if d == "float64":
+        e = objective_error(P["A"], P["b"], x, f_ref)
+      else:  # float32: the excess objective relative to f(0)
+        r = np.einsum("bij,bj->bi", P["A"], x) - P["b"]
+        e = (0.5 * np.sum(r * r, 1) - f_ref) / np.maximum(0.5 * np.sum(P["b"] ** 2, 1), 1e-300)
+      errs.append(np.where(inbox, e, np.inf))
+    e = np.concatenate(errs)
+    return dict(ok=float(np.mean(e <= tol[d])), p50=float(np.median(e)), p99=float(np.quantile(e, 0.99)),
+                max=float(e.max()), problems=int(e.size))
 
-  jobs = [(d, K) for d in dtypes for K in iters_list]
-  peers_done = set()
-  for d, K in tqdm(jobs, desc="configs"):
-    dt = np.dtype(d)
-    solve1 = lambda A, b, lo, hi: qpjax.solve_box_lsq(A, b, lo, hi, iters=K)[0]
-    fv = jax.jit(jax.vmap(solve1))
-    r = accuracy(lambda *a: fv(*[jnp.asarray(v) for v in a]), dt)
-    acc = dict(frac=float(np.mean(r < tol[d])), p50=float(np.median(r)), p9999=float(np.quantile(r, 0.9999)),
-               max=float(r.max()))
-    ctl = jax.jit(jax.vmap(lambda lim, q, qd, A, b: qpjax.qp_control(lim, q, qd, A, b, 0.01, iters=K)[0]))
-    for B in tqdm(sizes, desc=f"{d} K={K}", leave=False):
-      A, b, lo, hi = [jnp.asarray(thr[k][:B].astype(dt)) for k in ("A", "b", "lo", "hi")]
-      if B == 1:
-        f1 = jax.jit(solve1)
-        ts, tc = _time(f1, (A[0], b[0], lo[0], hi[0]), max(args.repeats, 50))
+  # 2. throughput -------------------------------------------------------------
+  thr = make_problems(rng, max(sizes), args.m)
+  for d in tqdm(dtypes, desc="dtypes"):
+    f = jax.jit(jax.vmap(lambda A, b, lo, hi: qpjax.solve_box_lsq(A, b, lo, hi, iters=K)))
+    results["accuracy"][f"qpjax {d}"] = accuracy(lambda *a: f(*a)[0], d)
+    for B in tqdm(sizes, desc=f"qpjax {d}", leave=False):
+      a = [jnp.asarray(thr[k][:B].astype(d)) for k in ("A", "b", "lo", "hi")]
+      ts, tc = _best(f, a, args.repeats)
+      it = np.asarray(f(*a)[1].iterations)
+      results["throughput"].append(dict(solver="qpjax", dtype=d, B=B, per_s=B / ts, compile_s=tc,
+                                        iters_mean=float(it.mean()), iters_max=int(it.max())))
+    for name, (kind, fp) in tqdm(peers.items(), desc="peers", leave=False):
+      if kind == "loop" and d != "float64":
+        continue
+      if kind == "loop":
+        results["accuracy"][f"{name} {d}"] = accuracy(fp, d)
+        Bt = min(2000, max(sizes))
+        a = [thr[k][:Bt] for k in ("A", "b", "lo", "hi")]
+        t = time.perf_counter(); fp(*a); ts = time.perf_counter() - t
+        for B in sizes:
+          results["throughput"].append(dict(solver=name, dtype=d, B=B, per_s=Bt / ts, compile_s=None,
+                                            note=f"rate of {Bt} problems"))
       else:
-        ts, tc = _time(fv, (A, b, lo, hi), args.repeats)
-      if (B, d) not in lim_state:
-        lim_state[(B, d)] = _limits_and_state(np.random.default_rng(1), B, n, dt)
-      lim, q, qd = lim_state[(B, d)]
-      tq, _ = _time(ctl, (lim, q, qd, A, b), args.repeats)
-      rows.append(dict(solver="qpjax", dtype=d, iters=K, B=B, m=args.m, solve_per_s=B / ts,
-                       control_per_s=B / tq, compile_s=tc, acc=acc))
-    if args.peers != "none" and d not in peers_done:
-      peers_done.add(d)
-      for name, (kind, fp) in tqdm(_peer_solvers(dt, DEFAULT_EPS).items(), desc="peers", leave=False):
-        if kind == "loop" and d != "float64":
-          continue
-        if kind == "loop":
-          r = accuracy(fp, dt)
-          Bt = min(2000, max(sizes))
-          a = [thr[k][:Bt] for k in ("A", "b", "lo", "hi")]
-          t = time.perf_counter(); fp(*a); ts = time.perf_counter() - t
-          rate = {B: Bt / ts for B in sizes}
-        else:
-          r = accuracy(lambda *a: fp(*[jnp.asarray(v) for v in a]), dt)
-          rate = {}
-          for B in sizes:
-            if B > args.peer_max_batch:
-              continue
-            a = [jnp.asarray(thr[k][:B].astype(dt)) for k in ("A", "b", "lo", "hi")]
-            ts, _ = _time(fp, a, args.repeats)
-            rate[B] = B / ts
-        acc = dict(frac=float(np.mean(r < tol[d])), p50=float(np.median(r)),
-                   p9999=float(np.quantile(r, 0.9999)), max=float(r.max()))
-        for B, v in rate.items():
-          rows.append(dict(solver=name, dtype=d, iters=None, B=B, m=args.m, solve_per_s=v,
-                           control_per_s=None, compile_s=None, acc=acc))
+        results["accuracy"][f"{name} {d}"] = accuracy(lambda *a: fp(*[jnp.asarray(v) for v in a]), d)
+        for B in sizes:
+          if B > args.peer_max_batch:
+            continue
+          a = [jnp.asarray(thr[k][:B].astype(d)) for k in ("A", "b", "lo", "hi")]
+          ts, tc = _best(fp, a, max(1, args.repeats // 2))
+          results["throughput"].append(dict(solver=name, dtype=d, B=B, per_s=B / ts, compile_s=tc))
+
+  # 4. control loop -----------------------------------------------------------
+  if args.control_episodes:
+    results["control"] = control_loop(args.control_episodes, args.control_steps, args.seed)
 
   meta = dict(device=_device_name(jax), backend=jax.default_backend(), jax=jax.__version__,
               date=datetime.datetime.now().isoformat(timespec="seconds"),
-              load_avg=os.getloadavg() if hasattr(os, "getloadavg") else None,
-              n=n, acc_problems=5 * args.acc_per_m, tolerance=tol, argv=vars(args))
+              load_avg=os.getloadavg() if hasattr(os, "getloadavg") else None, n=n, iters=K,
+              stages=[list(s) for s in solver.STAGES], argv=vars(args))
   os.makedirs(args.out, exist_ok=True)
-  with open(os.path.join(args.out, "results.json"), "w") as f:
-    json.dump(dict(meta=meta, rows=rows), f, indent=1)
-  md = [f"Device: {meta['device']}; jax {meta['jax']}; {meta['date']}; load average {meta['load_avg']}",
-        "",
-        f"Throughput: m = {args.m}, n = {n}, mixed families. Accuracy: {5 * args.acc_per_m} problems, "
-        "m = 2..6, mixed families; residual = scaled natural residual (f64 evaluation) / box scale; "
-        "'ok' = fraction below 1e-9 (float64) or 1e-4 (float32), in the box and finite.",
-        "",
-        "| solver | dtype | K | B | solve problems/s | bounds+solve (qp_control) /s | ok | residual p50 | p99.99 | max |",
-        "|---|---|---|---|---|---|---|---|---|---|"]
-  for r in rows:
-    a = r["acc"]
-    md.append(f"| {r['solver']} | {r['dtype']} | {r['iters'] or ''} | {r['B']} | {r['solve_per_s']:.3g} | "
-              f"{'' if r['control_per_s'] is None else format(r['control_per_s'], '.3g')} | "
-              f"{100 * a['frac']:.2f}% | {a['p50']:.1e} | {a['p9999']:.1e} | {a['max']:.1e} |")
-  with open(os.path.join(args.out, "table.md"), "w") as f:
-    f.write("\n".join(md) + "\n")
+  with open(os.path.join(args.out, "results.json"), "w") as fh:
+    json.dump(dict(meta=meta, **results), fh, indent=1)
+  md = [f"Device: {meta['device']}; jax {meta['jax']}; {meta['date']}; load average {meta['load_avg']}; "
+        f"iters cap {K}; stages {meta['stages']}", ""]
+  if results["latency"]:
+    lat = results["latency"]
+    ref = lat.get("daqp (C, Python API), same box problem")
+    md += [f"Latency, one problem (n = 7, m = {args.m}), float64, numpy in / numpy out, "
+           f"{args.latency_reps} single calls per row, interleaved:", "",
+           "| call | median us | p99 us | median / daqp |", "|---|---|---|---|"]
+    for k, (p50, p99) in lat.items():
+      md.append(f"| {k} | {p50:.1f} | {p99:.1f} | {'' if ref is None else format(p50 / ref[0], '.2f')} |")
+    md.append("")
+  md += [f"Throughput: m = {args.m}, n = 7, mixed families (3 % infinite bounds); best of "
+         f"{args.repeats} calls.", "",
+         "| solver | dtype | B | problems/s | iterations mean / max | compile s |", "|---|---|---|---|---|---|"]
+  for r in results["throughput"]:
+    its = f"{r['iters_mean']:.2f} / {r['iters_max']}" if "iters_mean" in r else r.get("note", "")
+    md.append(f"| {r['solver']} | {r['dtype']} | {r['B']} | {r['per_s']:.3g} | {its} | "
+              f"{'' if r['compile_s'] is None else format(r['compile_s'], '.1f')} |")
+  md += ["", f"Accuracy: {5 * args.acc_per_m} problems (m = 2..6, mixed families, finite boxes) against "
+         "the exact optimum (enumeration); error = (f - f*) / max(f*, 1e-12 f(0)) in float64, "
+         "(f - f*) / f(0) in float32 (float64 evaluation, float32-rounded data); ok = below "
+         "1e-9 / 1e-4, in the box and finite.", "",
+         "| solver | ok | error p50 | p99 | max |", "|---|---|---|---|---|"]
+  for k, a in results["accuracy"].items():
+    md.append(f"| {k} | {100 * a['ok']:.2f} % | {a['p50']:.1e} | {a['p99']:.1e} | {a['max']:.1e} |")
+  c = results["control"]
+  if c:
+    md += ["", f"Control loop: {c['episodes']} sweep episodes x {c['steps']} steps (IBVS, PA10, kinematic "
+           "plant); qp_control iterations per step:", "",
+           "| start | mean | p50 | p99 | max |", "|---|---|---|---|---|",
+           f"| cold | {c['cold']['mean']:.2f} | {c['cold']['p50']:.0f} | {c['cold']['p99']:.0f} | {c['cold']['max']:.0f} |",
+           f"| warm (previous step's active set) | {c['warm']['mean']:.2f} | {c['warm']['p50']:.0f} | "
+           f"{c['warm']['p99']:.0f} | {c['warm']['max']:.0f} |", "",
+           f"Active set unchanged from the previous step: {100 * c['active_set_unchanged']:.1f} % of steps; "
+           f"steps with an active bound: {100 * c['steps_with_active_bounds']:.1f} %; warm vs cold: max relative "
+           f"difference of qd {c['warm_vs_cold_max_rel_diff']:.1e}, of the objective {c['warm_vs_cold_objective']:.1e}; "
+           f"below the iteration cap {100 * c['converged']:.2f} %."]
+  with open(os.path.join(args.out, "table.md"), "w") as fh:
+    fh.write("\n".join(md) + "\n")
   print("\n".join(md))
 
 
