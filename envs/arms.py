@@ -1,7 +1,7 @@
 """More arms: the Franka Panda, the UR5 and the Kinova Jaco2 (6 dof) from example-robot-data's URDFs.
 
-`load_panda()`, `load_ur5()`, `load_kinova()` (registered with `envs.robots.register_robot` as "panda",
-"ur5", "kinova" when this module is imported) return an `envs.robots.Robot` like `load_pa10()`:
+`load_panda()`, `load_ur5()`, `load_kinova()` (listed in `envs.catalog.ROBOTS` as "panda", "ur5", "kinova";
+importing this module registers nothing) return an `envs.robots.Robot` like `load_pa10()`:
 
 * the URDF (files only: ``<site-packages>/cmeel.prefix/share/example-robot-data/robots/...``, or the folder
   in ``$EXAMPLE_ROBOT_DATA_DIR``) is read as text and stripped before MuJoCo sees it: every ``<visual>``,
@@ -31,13 +31,17 @@ Limits (`Robot.limits`):
       3.14 / 4.19; neither manufacturer publishes per-joint acceleration limits.
 
 Scenes: `ARM_HOME[name]` is a configuration with the camera looking straight down from about 0.35-0.5 m;
-`make_arm_scene(robot)` places the IBVS cube of `envs.ibvs` on the floor where the camera's optical axis at
-that home pose meets the cube's top face, so the same scene and runner work for every arm.
+`envs.catalog.make_scene(robot)` places the IBVS cube of `envs.ibvs` on the floor where the camera's optical
+axis at that home pose meets the cube's top face (`envs.ibvs.place_cube_scene`), so the same scene and
+runner work for every arm. This module knows nothing of scenes: `home_q`, `cube_under_camera` and
+`make_arm_scene` are kept here only as lazy aliases of `envs.catalog.home_q`, `envs.ibvs.cube_under_camera`
+and `envs.catalog.make_arm_scene`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import os
 import sysconfig
 import xml.etree.ElementTree as ET
@@ -45,8 +49,7 @@ import xml.etree.ElementTree as ET
 import mujoco
 import numpy as np
 
-from envs import ibvs
-from envs.robots import Robot, register_robot, robot_from_model
+from envs.robots import Robot, robot_from_model
 from qpjax.errors import QpjaxError
 
 FOVY_DEG = float(np.degrees(2 * np.arctan(240.0 / 800.0)))  # f = 800 px at 480 px image height
@@ -300,53 +303,12 @@ def load_kinova() -> Robot:
   return load_arm("kinova")
 
 
-register_robot("panda", load_panda)
-register_robot("ur5", load_ur5)
-register_robot("kinova", load_kinova)
+# Names that lived here when this module also placed the scene; resolved on first use (module __getattr__),
+# so importing envs.arms imports neither the scene nor the catalog.
+_MOVED = {"home_q": "envs.catalog", "make_arm_scene": "envs.catalog", "cube_under_camera": "envs.ibvs"}
 
 
-def home_q(robot: Robot) -> np.ndarray:
-  """The home configuration of a robot: `ARM_HOME[name]`, or the PA10's `envs.ibvs.HOME_Q`."""
-  if robot.name == "pa10":
-    return np.array(ibvs.HOME_Q)
-  if robot.name not in ARM_HOME:
-    raise QpjaxError(f"no home pose for robot {robot.name!r}; known: {sorted(ARM_HOME)} and 'pa10'")
-  return np.array(ARM_HOME[robot.name], float)
-
-
-def cube_under_camera(robot: Robot, q, cube_size: float = 0.05) -> np.ndarray:
-  """Cube centre (3,) [m] on the floor (z = 0) whose top-face centre lies on the optical axis at q.
-
-  Raises:
-    QpjaxError: the camera does not look down at the cube's top face from above.
-  """
-  m = robot.mj_model
-  d = mujoco.MjData(m)
-  d.qpos[:] = np.asarray(q, float)
-  mujoco.mj_kinematics(m, d)
-  mujoco.mj_camlight(m, d)
-  c = np.array(d.cam_xpos[robot.camera])
-  axis = -d.cam_xmat[robot.camera].reshape(3, 3)[:, 2]  # MuJoCo cameras look along their -z
-  if axis[2] > -0.2 or c[2] <= cube_size + 0.05:
-    raise QpjaxError(f"robot {robot.name!r}: the camera at q does not look down at the floor "
-                     f"(camera z = {c[2]:.3f} m, optical axis {axis.round(3).tolist()})")
-  t = (cube_size - c[2]) / axis[2]
-  top = c + t * axis
-  return np.array([top[0], top[1], 0.5 * cube_size])
-
-
-def make_arm_scene(robot: Robot | str, q_home=None, *, cube_size: float = 0.05, **kw) -> ibvs.IbvsScene:
-  """The IBVS cube scene of `envs.ibvs` for any robot, the cube placed under the camera at `q_home`.
-
-  Args:
-    robot: a `Robot` or a registry name ("panda", "ur5", "kinova", "pa10").
-    q_home: (n,) configuration the cube is placed for (default `home_q(robot)`).
-    cube_size: cube edge [m].
-    **kw: passed to `envs.ibvs.make_ibvs_scene` (f, width, height, lam, corners).
-  """
-  if isinstance(robot, str):
-    from envs.robots import load_robot
-    robot = load_robot(robot)
-  q_home = home_q(robot) if q_home is None else np.asarray(q_home, float)
-  center = cube_under_camera(robot, q_home, cube_size)
-  return ibvs.make_ibvs_scene(robot, cube_center=tuple(center.tolist()), cube_size=cube_size, **kw)
+def __getattr__(name: str):
+  if name in _MOVED:
+    return getattr(importlib.import_module(_MOVED[name]), name)
+  raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -11,6 +11,10 @@ controllers is, with the scene's `interface` (SPEC section 5):
   screw v* = -lambda L_s^+ (s - s*) and the controller gets A = V J (6 x 7, camera frame), b = v*
   (`qpjax.servo.ibvs_screw_task`).
 
+Placement: `HOME_Q` is the PA10's home pose (the one definition), looking straight down at the default cube
+`CUBE_CENTER`; for other robots `place_cube_scene(robot, q)` puts the cube on the floor under the camera at a
+given pose (`cube_under_camera`). Which robot has which home pose is `envs.catalog`'s table.
+
 Everything taking `q` is jittable; `make_ibvs_scene`, `target_features` and `validate` check concrete
 inputs and raise `qpjax.QpjaxError` naming the field.
 """
@@ -22,6 +26,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 
 from envs.robots import Kinematics, Robot, kinematics, load_pa10
@@ -29,8 +34,10 @@ from qpjax import servo
 from qpjax.errors import QpjaxError
 from qpjax.limits import JointLimits
 
-# A home pose looking straight down at the default cube from about 0.4 m (camera at x ~ 0.65 m).
+# The PA10's home pose, looking straight down at the default cube from about 0.4 m (camera at x ~ 0.65 m;
+# 1.6 mm off the cube's centre). Defined here only: envs.catalog, envs.sampling and experiments/ refer to it.
 HOME_Q = (0.0, 0.4, 0.0, 1.5, 0.0, 1.24159265, 0.0)
+CUBE_CENTER = (0.65, 0.0, 0.025)  # [m] the default cube (5 cm, resting on the floor in front of the PA10)
 INTERFACES = ("image", "screw")
 
 
@@ -81,7 +88,7 @@ def cube_corners(center, size) -> np.ndarray:
                    for i in range(8)])
 
 
-def make_ibvs_scene(robot: Robot | None = None, *, cube_center=(0.65, 0.0, 0.025), cube_size=0.05,
+def make_ibvs_scene(robot: Robot | None = None, *, cube_center=CUBE_CENTER, cube_size=0.05,
                     corners=(4, 7), f=800.0, width=640, height=480, lam=1.0,
                     interface: str = "image") -> IbvsScene:
   """Build the scene (host side).
@@ -111,6 +118,43 @@ def make_ibvs_scene(robot: Robot | None = None, *, cube_center=(0.65, 0.0, 0.025
   return IbvsScene(robot=robot, corners=jnp.asarray(pts), cube_center=jnp.asarray(cube_center, float),
                    cube_size=jnp.asarray(float(cube_size)), f=jnp.asarray(float(f)), lam=jnp.asarray(float(lam)),
                    width=int(width), height=int(height), interface=str(interface))
+
+
+def cube_under_camera(robot: Robot, q, cube_size: float = 0.05) -> np.ndarray:
+  """Cube centre (3,) [m] on the floor (z = 0) whose top-face centre lies on the optical axis at q (host side).
+
+  Raises:
+    QpjaxError: the camera does not look down at the cube's top face from above.
+  """
+  m = robot.mj_model
+  d = mujoco.MjData(m)
+  d.qpos[:] = np.asarray(q, float)
+  mujoco.mj_kinematics(m, d)
+  mujoco.mj_camlight(m, d)
+  c = np.array(d.cam_xpos[robot.camera])
+  axis = -d.cam_xmat[robot.camera].reshape(3, 3)[:, 2]  # MuJoCo cameras look along their -z
+  if axis[2] > -0.2 or c[2] <= cube_size + 0.05:
+    raise QpjaxError(f"robot {robot.name!r}: the camera at q does not look down at the floor "
+                     f"(camera z = {c[2]:.3f} m, optical axis {axis.round(3).tolist()})")
+  t = (cube_size - c[2]) / axis[2]
+  top = c + t * axis
+  return np.array([top[0], top[1], 0.5 * cube_size])
+
+
+def place_cube_scene(robot: Robot, q, *, cube_size: float = 0.05, **kw) -> IbvsScene:
+  """The cube scene for any robot, the cube placed under the camera at the (n,) configuration q (host side).
+
+  Args:
+    robot: a `Robot` with an eye camera.
+    q: (n,) configuration [rad] whose camera looks down at the floor (e.g. `envs.catalog.home_q(robot)`).
+    cube_size: cube edge [m].
+    **kw: passed to `make_ibvs_scene` (f, width, height, lam, corners, interface).
+
+  Raises:
+    QpjaxError: the camera at q does not look down at the floor (`cube_under_camera`), bad scene fields.
+  """
+  center = cube_under_camera(robot, q, cube_size)
+  return make_ibvs_scene(robot, cube_center=tuple(center.tolist()), cube_size=cube_size, **kw)
 
 
 def observe(scene: IbvsScene, q: jax.Array, f=None) -> Observation:

@@ -3,11 +3,11 @@
 The analytic loop of `envs.runner` projects the cube corners with `qpjax.servo`; this module closes the loop
 through pixels instead, for a single episode on the host:
 
-1. `make_render_model(scene)` builds a MuJoCo model for rendering: the robot's MJCF (`envs/assets/pa10.xml`
-   or `envs.arms.arm_spec`) plus the cube (a box geom), one small coloured sphere marker centred on each
-   tracked corner (emissive, so their colour does not depend on lighting), a floor if the robot MJCF has
-   none, a light; the eye camera's fovy is set to 2 atan(height / (2 f)) so that the rendered pinhole is the
-   scene's (f, principal point at the image centre).
+1. `make_render_model(scene)` builds a MuJoCo model for rendering: the robot's MJCF
+   (`envs.catalog.robot_mjspec`: `envs/assets/pa10.xml` or `envs.arms.arm_spec`) plus the cube (a box geom),
+   one small coloured sphere marker centred on each tracked corner (emissive, so their colour does not
+   depend on lighting), a floor if the robot MJCF has none, a light; the eye camera's fovy is set to
+   2 atan(height / (2 f)) so that the rendered pinhole is the scene's (f, principal point at the image centre).
 2. `EyeCamera.render(q)` renders the eye camera with `mujoco.Renderer` at the scene's image size times
    `scale` (e.g. 0.5 -> 320 x 240 for the 640 x 480 scene).
 3. `detect_markers(img, colors)` thresholds each marker colour (cv2.inRange), takes the centroid of the
@@ -37,9 +37,8 @@ import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from envs import ibvs, runner  # noqa: E402
+from envs import catalog, ibvs, runner  # noqa: E402
 from envs.plants import Plant, PlantParams, kinematic_plant  # noqa: E402
-from envs.robots import ASSETS  # noqa: E402
 from qpjax.errors import QpjaxError  # noqa: E402
 from qpjax.limits import JointLimits  # noqa: E402
 
@@ -93,13 +92,8 @@ def ensure_gl() -> str:
 
 
 def robot_spec(name: str) -> mujoco.MjSpec:
-  """The editable MJCF spec of a registered robot ("pa10", or one of `envs.arms.ARMS`)."""
-  if name == "pa10":
-    return mujoco.MjSpec.from_file(os.path.join(ASSETS, "pa10.xml"))
-  from envs import arms
-  if name in arms.ARMS:
-    return arms.arm_spec(name)[0]
-  raise QpjaxError(f"render: no MJCF spec for robot {name!r} (known: 'pa10', {sorted(arms.ARMS)})")
+  """The editable MJCF spec of a catalog robot ("pa10", "panda", "ur5", "kinova"; `envs.catalog.robot_mjspec`)."""
+  return catalog.robot_mjspec(name)
 
 
 class RenderModel(NamedTuple):

@@ -1,6 +1,7 @@
 """Robots: the one host boundary between MJCF files and jitted code (DESIGN.md, SPEC section 7).
 
-`load_robot(name)` reads an MJCF once (host side, NumPy/MuJoCo C) into a frozen `Robot` pytree:
+A loader (`load_pa10()`, `envs.arms.load_panda()`, ...; by name `envs.catalog.load_robot(name)`) reads an
+MJCF once (host side, NumPy/MuJoCo C) into a frozen `Robot` pytree:
 the MJX model (traced leaves), the joint limits as a `qpjax.JointLimits`, the torque limits and the
 static indices of the flange site and the eye camera. Everything downstream is pure JAX on arrays.
 
@@ -15,13 +16,17 @@ PA10-7C (geometry A, docs/pa10.md sections 3-5 and 9):
   * accelerations [rad/s^2]: 5, 5, 10, 10, 30, 30, 30 -- *estimates* of section 5 (velocity limit / ~0.2 s,
     below what the torque estimates allow with a 10 kg payload at full reach), symmetric;
   * torques [N m]: 265, 265, 100, 100, 18, 18, 18 -- *estimates* (section 5, motor-side values x 50).
+
+This module imports no other `envs` module. `load_robot` and `register_robot` (the catalog's) are kept here
+as lazy aliases of `envs.catalog.load_robot` / `envs.catalog.register_robot` for older callers.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import os
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -33,6 +38,7 @@ from qpjax.errors import QpjaxError
 from qpjax.limits import JointLimits
 
 ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
+PA10_XML = os.path.join(ASSETS, "pa10.xml")
 
 PA10_V_MAX = (1.0, 1.0, 2.0, 2.0, 2 * np.pi, 2 * np.pi, 2 * np.pi)  # [rad/s], pa10.md section 4
 PA10_A_MAX = (5.0, 5.0, 10.0, 10.0, 30.0, 30.0, 30.0)  # [rad/s^2], estimates, pa10.md section 5
@@ -179,29 +185,20 @@ def robot_from_model(
 
 def load_pa10() -> Robot:
   """The Mitsubishi PA10-7C, geometry A (envs/assets/pa10.xml; limits documented in this module)."""
-  m = mujoco.MjModel.from_xml_path(os.path.join(ASSETS, "pa10.xml"))
+  m = mujoco.MjModel.from_xml_path(PA10_XML)
   return robot_from_model(m, name="pa10", v_max=PA10_V_MAX, a_max=PA10_A_MAX)
 
 
-_REGISTRY: dict[str, Callable[[], Robot]] = {"pa10": load_pa10}
+def pa10_mjspec() -> mujoco.MjSpec:
+  """The editable MJCF spec of the PA10 (for rendering models that add a cube, markers, a floor)."""
+  return mujoco.MjSpec.from_file(PA10_XML)
 
 
-def register_robot(name: str, loader: Callable[[], Robot]) -> None:
-  """Add a loader to the registry used by `load_robot`."""
-  _REGISTRY[name] = loader
-
-
-def load_robot(name: str) -> Robot:
-  """Load a registered robot by name ('pa10'; 'panda', 'ur5', 'kinova' from `envs.arms`).
-
-  Raises:
-    QpjaxError: unknown name (the message lists the known ones).
-  """
-  if name not in _REGISTRY:
-    import envs.arms  # noqa: F401  (lazy: registers the example-robot-data arms)
-  if name not in _REGISTRY:
-    raise QpjaxError(f"unknown robot {name!r}; known robots: {sorted(_REGISTRY)}")
-  return _REGISTRY[name]()
+def __getattr__(name: str):
+  # load_robot / register_robot moved to envs.catalog (the explicit table of robots); resolved on first use.
+  if name in ("load_robot", "register_robot"):
+    return getattr(importlib.import_module("envs.catalog"), name)
+  raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def kinematics(robot: Robot, q: jax.Array) -> Kinematics:

@@ -82,9 +82,9 @@ def build(kind: str, robot, scene, B: int, T: int, substeps: int):
   from mujoco import mjx
 
   import qpjax
-  from envs import arms, ibvs, plants, runner
+  from envs import catalog, ibvs, plants, runner
 
-  home = arms.home_q(robot)
+  home = catalog.home_q(robot)
   n = robot.n
   rng = np.random.default_rng(0)
   dt = float(robot.mj_model.opt.timestep)
@@ -178,8 +178,7 @@ def main(argv=None) -> int:
     jax.config.update("jax_enable_x64", True)
   from tqdm import tqdm
 
-  from envs import arms, ibvs
-  from envs.robots import load_robot
+  from envs import catalog
 
   sizes = [int(x) for x in args.sizes.split(",") if x.strip()]
   kinds = [k.strip() for k in args.kinds.split(",") if k.strip()]
@@ -195,8 +194,8 @@ def main(argv=None) -> int:
     _write_report(saved["rows"], saved["machine"], args)
     return 0
   info = machine_info()
-  robot = load_robot(args.robot)
-  scene = ibvs.make_ibvs_scene(robot) if args.robot == "pa10" else arms.make_arm_scene(robot)
+  robot = catalog.load_robot(args.robot)
+  scene = catalog.make_scene(robot)
   rows = []
   os.makedirs(args.out, exist_ok=True)
   for B in sizes:

@@ -30,6 +30,7 @@ import time
 
 import numpy as np
 
+from envs import ibvs
 from qpjax.limits import JointLimits
 
 HUGE = 1e6  # "no limit" for velocities [rad/s] and accelerations [rad/s^2]
@@ -99,7 +100,7 @@ VELOCITY_WINDOW = 40  # steps of the 8.2 velocity-error figure and summary (the 
 # the camera rises vertically until the arm is stretched (boundary singularity, wrist ~0.95 m from the
 # shoulder). Not tuned: the camera is 1.6 mm off the cube's centre at HOME_Q, so the two points are not
 # exactly symmetric about the image centre (which would make any rotation useless to a least-squares law).
-HOME_Q = (0.0, 0.4, 0.0, 1.5, 0.0, 1.24159265, 0.0)  # = envs.ibvs.HOME_Q
+HOME_Q = ibvs.HOME_Q  # the scene's home pose (defined once, in envs/ibvs.py)
 
 SINGULARITY = IbvsCase(
     name="singularity", title="8.3 singularity (swap the two corners; plant: real limits)",

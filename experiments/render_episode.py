@@ -190,10 +190,9 @@ def main(argv=None) -> int:
   from tqdm import tqdm
 
   import qpjax
-  from envs import arms, ibvs, plants, render
-  from envs.robots import load_robot
+  from envs import catalog, ibvs, plants, render
 
-  robot = load_robot(args.robot)
+  robot = catalog.load_robot(args.robot)
   if args.paper == "8.3":
     from experiments import paper_scenes as S
     case = S.SINGULARITY
@@ -205,8 +204,8 @@ def main(argv=None) -> int:
     if "--steps" not in (argv or sys.argv):
       args.steps = case.T
   else:
-    scene = ibvs.make_ibvs_scene(robot) if args.robot == "pa10" else arms.make_arm_scene(robot)
-    home = arms.home_q(robot)
+    scene = catalog.make_scene(robot)
+    home = catalog.home_q(robot)
     delta = np.array([0.05, -0.035, 0.03, 0.06, -0.06, 0.05, 0.3])[:robot.n] * args.offset
     q0 = home + delta
     s_star = np.asarray(ibvs.target_features(scene, home))  # servo back to the home view

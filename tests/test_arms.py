@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import mujoco
 import pytest
 
-from envs import arms, ibvs, plants, robots, runner
+from envs import arms, catalog, ibvs, plants, robots, runner
 import qpjax
 from qpjax import QpjaxError
 
@@ -20,7 +20,7 @@ N_DOF = dict(panda=7, ur5=6, kinova=6)
 
 @pytest.fixture(scope="module", params=NAMES)
 def robot(request):
-  return robots.load_robot(request.param)
+  return catalog.load_robot(request.param)
 
 
 def test_load_and_limits(robot):
@@ -34,7 +34,7 @@ def test_load_and_limits(robot):
   assert np.all(lim.q_min < lim.q_max) and np.all(np.isfinite(lim.q_min))
   assert np.all(lim.v_max > 0) and np.all(lim.a_max > 0) and np.all(lim.a_min < 0)
   assert np.all(np.isfinite(robot.torque_limits))
-  home = arms.home_q(robot)
+  home = catalog.home_q(robot)
   assert np.all((home > lim.q_min) & (home < lim.q_max))
   if robot.name == "panda":  # URDF values
     np.testing.assert_allclose(lim.q_min[3], -3.0718)
@@ -48,7 +48,7 @@ def test_fk_matches_mujoco_c(robot):
   d = mujoco.MjData(m)
   rng = np.random.default_rng(0)
   lim = robot.limits
-  qs = [arms.home_q(robot)] + [rng.uniform(np.maximum(lim.q_min, -3), np.minimum(lim.q_max, 3))
+  qs = [catalog.home_q(robot)] + [rng.uniform(np.maximum(lim.q_min, -3), np.minimum(lim.q_max, 3))
                                for _ in range(3)]
   ks = jax.jit(jax.vmap(robots.kinematics, in_axes=(None, 0)))(robot, jnp.asarray(np.array(qs)))
   for i, q in enumerate(qs):
@@ -68,8 +68,8 @@ def test_fk_matches_mujoco_c(robot):
 
 
 def test_home_camera_sees_cube(robot):
-  scene = arms.make_arm_scene(robot)
-  obs = ibvs.observe(scene, jnp.asarray(arms.home_q(robot)))
+  scene = catalog.make_scene(robot)
+  obs = ibvs.observe(scene, jnp.asarray(catalog.home_q(robot)))
   uv = np.asarray(obs.s).reshape(-1, 2)
   assert np.all(np.asarray(obs.Z) > 0.2)
   assert np.all(np.abs(uv) < 150)  # near the image centre
@@ -80,10 +80,10 @@ def test_unknown_and_bad():
   with pytest.raises(QpjaxError, match="unknown arm"):
     arms.arm_spec("nope")
   with pytest.raises(QpjaxError, match="unknown robot"):
-    robots.load_robot("nope")
-  r = robots.load_robot("ur5")
+    catalog.load_robot("nope")
+  r = catalog.load_robot("ur5")
   with pytest.raises(QpjaxError, match="look down"):
-    arms.cube_under_camera(r, np.zeros(6))  # upright-ish UR5: camera looks sideways
+    ibvs.cube_under_camera(r, np.zeros(6))  # upright-ish UR5: camera looks sideways
 
 
 def test_dynamic_plant_servo_tracks():
@@ -101,9 +101,9 @@ def test_dynamic_plant_servo_tracks():
 
 @pytest.mark.parametrize("name", ("panda", "ur5"))
 def test_ibvs_qp_reduces_error(name):
-  robot = robots.load_robot(name)
-  scene = arms.make_arm_scene(robot)
-  home = arms.home_q(robot)
+  robot = catalog.load_robot(name)
+  scene = catalog.make_scene(robot)
+  home = catalog.home_q(robot)
   rng = np.random.default_rng(1)
   target = home + rng.uniform(-0.08, 0.08, robot.n)
   ep = runner.make_episode(scene, home, q_target=target, h=0.02, lam=5.0)

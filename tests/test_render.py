@@ -9,7 +9,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 import qpjax  # noqa: E402
-from envs import arms, ibvs, render  # noqa: E402
+from envs import catalog, ibvs, render  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -18,7 +18,7 @@ def pa10_scene():
 
 
 def _configs(robot, count=3, spread=0.08, seed=0):
-  home = arms.home_q(robot)
+  home = catalog.home_q(robot)
   rng = np.random.default_rng(seed)
   return [home] + [home + rng.uniform(-spread, spread, robot.n) for _ in range(count - 1)]
 
@@ -38,7 +38,7 @@ def test_detection_matches_projection_pa10(pa10_scene, scale):
 
 
 def test_detection_matches_projection_panda():
-  scene = arms.make_arm_scene("panda")
+  scene = catalog.make_scene("panda")
   cam = render.EyeCamera(scene, scale=0.5)
   try:
     for q in _configs(scene.robot, seed=1):
