@@ -17,7 +17,8 @@ For every batch size B of --sizes, side by side in one run (same robot, same dty
 
 Each measurement: compile once (seconds reported), then --repeats timed calls of B x T env steps
 (block_until_ready), the best is reported. Outputs: OUT/bench.md (table + machine), OUT/bench.json, and the
-table copied to --docs (default docs/bench_envs.md; '' to skip).
+with ``--docs PATH`` also a copy of the table there (docs are updated on purpose:
+``--docs docs/bench_envs.md``; default: none).
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ def parse_args(argv=None) -> argparse.Namespace:
   p.add_argument("--kinds", default=",".join(KINDS), help=f"subset of {','.join(KINDS)}")
   p.add_argument("--float32", action="store_true", help="single precision (default float64)")
   p.add_argument("--out", default="results/bench_envs", help="output folder (default results/bench_envs)")
-  p.add_argument("--docs", default="docs/bench_envs.md", help="copy of the table ('' = none)")
+  p.add_argument("--docs", default="", help="also copy the table here, e.g. docs/bench_envs.md (default: none)")
   p.add_argument("--report-only", dest="report_only", action="store_true",
                  help="rebuild bench.md (and --docs) from OUT/bench.json without measuring")
   return p.parse_args(argv)
