@@ -53,7 +53,7 @@ class ControlInfo(NamedTuple):
 
 def qp_control(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, weights=None,
                eps: float = DEFAULT_EPS, iters: int = DEFAULT_ITERS, variant: str = "paper",
-               active0=None, decel=None, lag=None, qd_meas=None, drift=None):
+               active0=None, decel=None, lag=None, qd_meas=None, drift=None, damping: float = 0.0):
   """One control step of the QP controller (Ellekilde et al. 2007).
 
   Args:
@@ -65,7 +65,8 @@ def qp_control(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, weights=None
     h: control period [s] > 0.
     J: ignored (the shared controller signature; baselines use it).
     weights: optional (m,) task weights W.
-    eps: Tikhonov weight relative to ||W A||_F^2.
+    eps: the solver's proximal weight (a numerical device that does not move the answer;
+      see `qpjax.solve_box_lsq`).
     iters: static solver iterations.
     variant: position-bound variant, "paper" or "exact-hold".
     active0: optional warm start (at_lower, at_upper) from the previous step's info.
@@ -83,6 +84,11 @@ def qp_control(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, weights=None
     drift: optional (n,) or () velocity disturbance [rad/s] the servo does not reject (its
       steady-state velocity error); the position bound limits the effective command
       u + drift (see `qpjax.velocity_bounds`).
+    damping: deliberate Tikhonov damping relative to ||W A||_F^2 (default 0: the problem as
+      posed), i.e. damped least squares min ||W(A qd - b)||^2 + damping ||W A||_F^2 ||qd||^2
+      in the box. The minimiser is then unique, and so is its derivative: pass it (e.g.
+      1e-4) when differentiating through a redundant task (m < n), where the undamped
+      minimiser is not unique once joints sit at a bound.
 
   Returns:
     (qd, info): qd (n,) inside the box and finite; info a `ControlInfo`.
@@ -104,7 +110,7 @@ def qp_control(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, weights=None
   qd_prev = jnp.asarray(qd_prev)
   x0 = jnp.where(jnp.isfinite(qd_prev), qd_prev, 0.0)
   qd, sinfo = solve_box_lsq(A, b, lo, hi, weights=weights, eps=eps, iters=iters, x0=x0,
-                            active0=active0)
+                            active0=active0, damping=damping)
   info = ControlInfo(lo=lo, hi=hi, lo_by=binfo.lo_by, hi_by=binfo.hi_by,
                      at_lower=sinfo.at_lower, at_upper=sinfo.at_upper,
                      residual=sinfo.residual, objective=sinfo.objective, exact=sinfo.exact,

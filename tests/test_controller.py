@@ -111,3 +111,43 @@ def test_bad_shapes_raise():
     qpjax.qp_control(lim, jnp.zeros(7), jnp.zeros(7), np.ones((4, 6)), np.ones(4), H)
   with pytest.raises(ValueError, match="period"):
     qpjax.qp_control(lim, jnp.zeros(7), jnp.zeros(7), A, np.ones(4), 0.0)
+
+
+def test_damping_is_damped_least_squares_and_its_gradient_is_right():
+  """qp_control(damping=d) = qp_control on the task rows [A; s I], [b; 0] with s^2 = d ||A||_F^2
+  (damped least squares in the box), and on redundant tasks (4 x 7) with 0-3 joints at a bound,
+  where the undamped minimiser is not unique, its derivative d/dt w . qd(A + t dA, b + t db)
+  matches central differences."""
+  n, m, d = 7, 4, 1e-4
+  lim = qpjax.JointLimits(q_min=-2.9 * jnp.ones(n), q_max=2.9 * jnp.ones(n), v_max=jnp.ones(n),
+                          a_max=1000.0 * jnp.ones(n))
+  z = jnp.zeros(n)
+
+  def damped(A, b):
+    return qpjax.qp_control(lim, z, z, A, b, H, damping=d)
+
+  def rows(A, b):
+    s = jnp.sqrt(d * jnp.sum(A * A))
+    return qpjax.qp_control(lim, z, z, jnp.concatenate([A, s * jnp.eye(n)]),
+                            jnp.concatenate([b, jnp.zeros(n)]), H)
+
+  def check(A, dA, b, db, w, e=1e-5):
+    f = lambda t: jnp.sum(w * damped(A + t * dA, b + t * db)[0])
+    qd, info = damped(A, b)
+    fd = (f(e) - f(-e)) / (2 * e)
+    return qd, rows(A, b)[0], jax.grad(f)(0.0), fd, jnp.sum(info.at_lower) + jnp.sum(info.at_upper)
+
+  rng = np.random.default_rng(3)
+  N = 256
+  args = [rng.standard_normal((N, m, n)), rng.standard_normal((N, m, n)),
+          rng.standard_normal((N, m)) * rng.uniform(0.3, 2.0, (N, 1)), rng.standard_normal((N, m)),
+          rng.standard_normal((N, n))]
+  qd, qd_rows, g, fd, nb = jax.jit(jax.vmap(check))(*[jnp.asarray(x) for x in args])
+  np.testing.assert_allclose(qd, qd_rows, rtol=1e-7, atol=1e-9)
+  assert np.sum((nb >= 1) & (nb <= 3)) >= 5  # the cases the undamped derivative gets wrong are covered
+  # 1e-4: the solver's derivative carries a weight ~sqrt(eps64) on the centre (against rounding
+  # amplification, a7cf7b4), measured up to 3.4e-5 relative with a joint at a bound; the
+  # undamped derivative is off by 5-50 % on these problems (docs/policy_results.md)
+  np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-7)
+  with pytest.raises(qpjax.QpjaxError):
+    qpjax.qp_control(lim, z, z, args[0][0], args[2][0], H, damping=-1.0)
