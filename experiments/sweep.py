@@ -531,7 +531,8 @@ def run(args: argparse.Namespace) -> dict:
   models = {c: dynamics.make_models(scene.robot, spec) for c, (_, spec) in split.items()}
   cfg = sampling.make_config(**args.sampling)
   sampling.check_config(scene, cfg)
-  substeps = args.substeps or max(1, math.ceil(float(cfg.h_max) / 0.002 - 1e-9))
+  # default: physics steps of at most the MJCF timestep (the 1e-9 absorbs rounding of h_max / timestep)
+  substeps = args.substeps or max(1, math.ceil(float(cfg.h_max) / scene.robot.timestep - 1e-9))
   plant = (plants.kinematic_plant("ramp") if args.plant == "kinematic"
            else plants.dynamic_plant(scene.robot, n_substeps=substeps))
 
