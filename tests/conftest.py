@@ -20,3 +20,21 @@ def _compilation_cache():
   yield
   if tmp is not None:
     tmp.cleanup()
+
+
+def compile_in_threads(jobs: dict, workers: int | None = None) -> dict:
+  """{name: (jitted function, args tuple)} -> {name: compiled executable}: `fn.lower(*args).compile()` of
+  every job in a thread pool (XLA's compile releases the GIL, so the 2-core CPU compiles two programs at
+  once instead of one after the other; tracing still takes turns). The same programs as calling the jitted
+  functions, each compiled once; tests call the executables."""
+  import concurrent.futures
+  n = workers or min(len(jobs), max(2, os.cpu_count() or 2), 4)
+  with concurrent.futures.ThreadPoolExecutor(max(1, n)) as pool:
+    futs = {k: pool.submit(lambda f, a: f.lower(*a).compile(), f, a) for k, (f, a) in jobs.items()}
+    return {k: f.result() for k, f in futs.items()}
+
+
+@pytest.fixture(scope="session")
+def compile_parallel():
+  """`compile_in_threads` for the tests' module fixtures."""
+  return compile_in_threads

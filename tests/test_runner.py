@@ -1,6 +1,8 @@
 """envs.runner (SPEC section 9): batched episodes under jit + vmap + scan with a stand-in controller.
 
-One batch shape (B = 4, T = 50) and module-scoped fixtures, so each runner compiles once.
+One batch shape (B = 4, T = 50) and module-scoped fixtures, so each runner compiles once; the module's four
+programs (batched, single-episode, and the two limits-model runners) are compiled together in threads by the
+`programs` fixture (tests/conftest.py: compile_in_threads), so that two compile at a time on the 2-core CPU.
 """
 
 from typing import NamedTuple
@@ -50,10 +52,40 @@ def episodes(scene):
   return runner.stack_episodes(eps)
 
 
+def rate_controller(limits, q, qd_prev, A, b, h, *, J=None):
+  """Stand-in that reveals the limits it was given: qd = 1e-3 * a_max (a constant, tiny command)."""
+  del q, qd_prev, A, b, h, J
+  return 1e-3 * limits.a_max, Info(fallback=jnp.array(False))
+
+
+T2 = 5  # the limits-model hook's horizon
+
+
 @pytest.fixture(scope="module")
-def batched(scene, episodes):
-  fn = runner.make_runner(scene, pinv_controller, T=T, tol_px=1.0, stride=10)
-  return fn(episodes)
+def programs(scene, episodes, compile_parallel):
+  """Every program of the module, compiled once and in parallel: the batched runner (make_runner), the
+  jitted single episode (run_episode), and make_runner(batched=False) of `rate_controller` without and with
+  a limits_model (which records the state type it is traced with in ``seen``)."""
+  seen = []
+
+  def model(limits, state, params):
+    seen.append(type(state).__name__)
+    return limits.replace(a_max=2.0 * limits.a_max)
+
+  ep0 = runner.episode_at(episodes, 0)
+  jobs = dict(
+      batched=(runner.make_runner(scene, pinv_controller, T=T, tol_px=1.0, stride=10), (episodes,)),
+      single=(jax.jit(lambda ep: runner.run_episode(scene, pinv_controller, ep, T=T, tol_px=1.0, stride=10)),
+              (ep0,)),
+      rate=(runner.make_runner(scene, rate_controller, T=T2, stride=1, batched=False), (ep0,)),
+      rate_model=(runner.make_runner(scene, rate_controller, T=T2, stride=1, batched=False, limits_model=model),
+                  (ep0,)))
+  return compile_parallel(jobs), seen
+
+
+@pytest.fixture(scope="module")
+def batched(programs, episodes):
+  return programs[0]["batched"](episodes)
 
 
 def test_shapes_and_finite(batched, scene):
@@ -90,8 +122,8 @@ def test_violations_reported(batched):
   assert np.all(m.vel_violation >= 0) and np.all(m.acc_violation >= 0)
 
 
-def test_vmap_equals_single(scene, episodes, batched):
-  single = jax.jit(lambda ep: runner.run_episode(scene, pinv_controller, ep, T=T, tol_px=1.0, stride=10))
+def test_vmap_equals_single(programs, episodes, batched):
+  single = programs[0]["single"]  # jax.jit of runner.run_episode on one episode
   for i in (1, 2):
     m1, tr1 = single(runner.episode_at(episodes, i))
     mb, trb = batched
@@ -116,25 +148,14 @@ def test_validation(scene):
         [runner.make_episode(scene, home, s_star=np.zeros(4))]), 0), T=7, stride=3)
 
 
-def rate_controller(limits, q, qd_prev, A, b, h, *, J=None):
-  """Stand-in that reveals the limits it was given: qd = 1e-3 * a_max (a constant, tiny command)."""
-  del q, qd_prev, A, b, h, J
-  return 1e-3 * limits.a_max, Info(fallback=jnp.array(False))
-
-
-def test_limits_model_hook(scene, episodes):
+def test_limits_model_hook(programs, episodes):
   """With a limits_model the controller gets its limits at every step (here 2 x a_max), and the runner
-  reports the velocity tracking error (kinematic plant: the command is followed exactly)."""
-  seen = []
-
-  def model(limits, state, params):
-    seen.append(type(state).__name__)
-    return limits.replace(a_max=2.0 * limits.a_max)
-
+  reports the velocity tracking error (kinematic plant: the command is followed exactly). The runners and
+  the model are the `programs` fixture's."""
+  progs, seen = programs
   ep = runner.episode_at(episodes, 0)
-  T2 = 5
-  m0, tr0 = runner.make_runner(scene, rate_controller, T=T2, stride=1, batched=False)(ep)
-  m1, tr1 = runner.make_runner(scene, rate_controller, T=T2, stride=1, batched=False, limits_model=model)(ep)
+  m0, tr0 = progs["rate"](ep)
+  m1, tr1 = progs["rate_model"](ep)
   assert seen == ["PlantState"]  # traced once, with the plant state
   a = np.asarray(ep.limits.a_max)
   np.testing.assert_allclose(np.asarray(tr0.qd), np.broadcast_to(1e-3 * a, (T2, 7)))
