@@ -19,6 +19,7 @@ from qpjax.controller import ControlInfo
 from qpjax.controller import qp_control
 from qpjax.errors import QpjaxError
 from qpjax.limits import JointLimits
+from qpjax.rows import solve_lsq
 from qpjax.solver import SolveInfo
 from qpjax.solver import natural_residual
 from qpjax.solver import solve_box_lsq
@@ -49,6 +50,7 @@ __all__ = [
     "qp_control",
     "servo",
     "solve_box_lsq",
+    "solve_lsq",
     "staircase_speed",
     "velocity_bounds",
     "weighted_least_norm",
