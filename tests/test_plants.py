@@ -1,4 +1,10 @@
-"""envs.plants (SPEC section 7): kinematic clipping / hard stops; dynamic plant gradients (jvp and vjp)."""
+"""envs.plants (SPEC section 7): kinematic clipping / hard stops; dynamic plant gradients (jvp and vjp).
+
+The MJX programs (rollout, the loss's value_and_grad and jvp; the lag identification, the two servo models and one
+plant step) are jitted once in module fixtures and warmed up together in threads (`programs`: the first call
+of each compiles it, two at a time on the 2-core CPU since XLA's compile releases the GIL); the tests call
+the same jitted functions with arguments of the same types, so they run without compiling again.
+"""
 
 import jax
 import jax.numpy as jnp
@@ -66,8 +72,7 @@ def robot():
   return envs.load_pa10()
 
 
-@pytest.fixture(scope="module")
-def rollout(robot):
+def _rollout(robot):
   plant = plants.dynamic_plant(robot, n_substeps=NSUB)
   q0 = jnp.array([0.1, 0.8, -0.2, 1.0, 0.3, 0.6, 0.0])
 
@@ -91,6 +96,52 @@ def rollout(robot):
   return jax.jit(run), jax.jit(loss), jax.jit(jax.value_and_grad(loss, argnums=(0, 1)), **FAST), jvp
 
 
+SERVO_Q0 = jnp.array([0.1, 0.8, -0.2, 1.0, 0.3, 0.6, 0.0])
+SERVO_U = jnp.array([0.2, -0.2, 0.3, 0.3, 1.0, -1.0, 1.0])
+
+
+def _servo(robot):
+  """The servo tests' jitted functions: identify_lag (0.3 s), the coupled and the diagonal servo_lag_model,
+  one step of the dynamic plant at payload 3 kg; with that plant's initial state and parameters."""
+  from envs import dynamics
+  plant = plants.dynamic_plant(robot, n_substeps=NSUB)
+  params = plants.PlantParams(limits=robot.limits, payload=jnp.array(3.0))
+  st = plant.init(SERVO_Q0, params)
+  return dict(ident=jax.jit(lambda q, p: dynamics.identify_lag(robot, q, p, duration=0.3)),
+              coupled=jax.jit(dynamics.servo_lag_model(robot)),
+              diag=jax.jit(dynamics.servo_lag_model(robot, coupled=False, drift=False)),
+              step=jax.jit(lambda s, u: plant.step(s, u, H, params)), plant=plant, params=params, st=st)
+
+
+@pytest.fixture(scope="module")
+def programs(robot):
+  """`_rollout` and `_servo`, with first calls of every jitted function at once, in threads (compiles them;
+  the results are dropped), with arguments of the types the tests use."""
+  import concurrent.futures
+  rollout, servo = _rollout(robot), _servo(robot)
+  run, loss, vg, jvp = rollout
+  c, p = jnp.zeros((STEPS, 7)), jnp.array(0.0)
+  calls = [(run, c, p), (vg, c, p), (jvp, c, p, c), (servo["ident"], jnp.asarray(SERVO_Q0), p),
+           (servo["coupled"], servo["st"], servo["params"]), (servo["diag"], servo["st"], servo["params"]),
+           (servo["step"], servo["st"], SERVO_U)]
+  with concurrent.futures.ThreadPoolExecutor(2) as pool:
+    for f in [pool.submit(f, *a) for f, *a in calls]:
+      jax.block_until_ready(f.result())
+  return rollout, servo
+
+
+@pytest.fixture(scope="module")
+def rollout(programs):
+  """(run, loss, value_and_grad, jvp) of a 2-period dynamic-plant rollout, jitted; run, value_and_grad and
+  jvp compiled (the finite differences take the loss from value_and_grad: loss itself is never compiled)."""
+  return programs[0]
+
+
+@pytest.fixture(scope="module")
+def servo(programs):
+  return programs[1]
+
+
 def test_dynamic_plant_tracks_velocity(robot, rollout):
   run = rollout[0]
   cmds = jnp.tile(jnp.array([0.2, -0.2, 0.3, 0.3, 1.0, -1.0, 1.0]), (STEPS, 1))
@@ -104,7 +155,8 @@ def test_dynamic_plant_tracks_velocity(robot, rollout):
 
 
 def test_dynamic_plant_gradients_vs_fd(rollout):
-  _, loss, vg, jvp = rollout
+  _, _, vg, jvp = rollout
+  loss = lambda c, p: vg(c, p)[0]  # the loss, through the value of the gradient's program (one compile less)
   rng = np.random.default_rng(0)
   cmds = jnp.asarray(rng.uniform(-0.5, 0.5, size=(STEPS, 7)))
   payload = jnp.array(2.0)
@@ -191,11 +243,11 @@ def test_lag_plant_records_crossings_inside_the_period():
 
 
 # ---------------------------------------------------------------- servo lags of the dynamic plant
-def test_servo_time_constants_match_the_identified_step_response(robot):
+def test_servo_time_constants_match_the_identified_step_response(robot, servo):
   from envs import dynamics, ibvs
   np.testing.assert_allclose(dynamics.servo_gains(robot), [310, 310, 85, 85, 4.5, 4.5, 4.5])
   q = jnp.asarray(ibvs.HOME_Q)
-  ident = jax.jit(lambda q, p: dynamics.identify_lag(robot, q, p, duration=0.3))
+  ident = servo["ident"]
   for payload in (0.0, 5.0):
     tau = np.asarray(dynamics.servo_time_constants(robot, q, payload))
     tau_id = np.asarray(ident(q, jnp.asarray(payload)))
@@ -206,14 +258,10 @@ def test_servo_time_constants_match_the_identified_step_response(robot):
                 np.asarray(dynamics.servo_time_constants(robot, q, 0.0))[:4])
 
 
-def test_servo_lag_model_gives_lag_matrix_measured_velocity_and_drift(robot):
+def test_servo_lag_model_gives_lag_matrix_measured_velocity_and_drift(robot, servo):
   from envs import dynamics
-  plant = plants.dynamic_plant(robot, n_substeps=NSUB)
-  params = plants.PlantParams(limits=robot.limits, payload=jnp.array(3.0))
-  q0 = jnp.array([0.1, 0.8, -0.2, 1.0, 0.3, 0.6, 0.0])
-  st = plant.init(q0, params)
-  coupled = jax.jit(dynamics.servo_lag_model(robot))
-  diag = jax.jit(dynamics.servo_lag_model(robot, coupled=False, drift=False))
+  params, st, q0 = servo["params"], servo["st"], SERVO_Q0
+  coupled, diag = servo["coupled"], servo["diag"]
   out = coupled(st, params)
   M = np.asarray(dynamics.mass_matrix(robot, q0, envs.robots.with_payload(robot, 3.0)))
   k = dynamics.servo_gains(robot)
@@ -223,7 +271,7 @@ def test_servo_lag_model_gives_lag_matrix_measured_velocity_and_drift(robot):
   d = diag(st, params)
   assert set(d) == {"lag", "qd_meas"}
   np.testing.assert_allclose(np.asarray(d["lag"]), np.diag(T), rtol=1e-12)
-  st, _ = jax.jit(lambda s, u: plant.step(s, u, H, params))(st, jnp.array([0.2, -0.2, 0.3, 0.3, 1.0, -1.0, 1.0]))
+  st, _ = servo["step"](st, SERVO_U)
   out = coupled(st, params)
   np.testing.assert_allclose(np.asarray(out["qd_meas"]), np.asarray(st.qd))
   T = np.asarray(out["lag"])
