@@ -35,13 +35,18 @@ the same step, one dense KKT solve per iteration:
 Each iteration solves the equality-constrained problem of the working set (variables fixed at
 a bound, rows held at equality) by a masked KKT system (LU), steps to it or to the first
 blocking constraint (which joins the working set), and at the working set's minimiser drops
-the most negative multiplier. A proximal term 1/2 eps ||y - y_k||^2 around the current
-iterate (column-scaled units, eps = 1e-12 in float64) keeps every KKT system nonsingular for
-a rank-deficient A (and for phase 1's zero curvature in x); it is refined away: a phase stops
-when two consecutive iterations have been optimal for the same working set (no blocking
-constraint, no negative multiplier), i.e. after one proximal refinement. The iteration count
-is capped (static `iters` per phase); `lax.while_loop` stops as soon as the problem (under
-vmap: every problem of the batch) is converged.
+the most negative multiplier. The working set stays linearly independent (a row blocks only
+if the step, which lies in the null space of the working set, moves towards it; a step below
+rounding size blocks nothing), so at a degenerate point (more constraints tight than
+variables, as with relaxed rows) only an independent subset is held. Two regularisations keep
+every KKT system nonsingular and are refined away: a proximal term 1/2 eps ||y - y_k||^2
+around the current iterate (column-scaled units, eps = 1e-12 in float64; rank-deficient A,
+phase 1's zero curvature in x), and a proximal method of multipliers on the rows
+(C_W dy - eps (nu - nu_k) = d_W - C_W y: quasi-definite; its fixed point holds the rows
+exactly). A phase stops when two consecutive iterations have been optimal for the same
+working set (no blocking constraint, no multiplier below -tol), i.e. after one proximal
+refinement. The iteration count is capped (static `iters` per phase); `lax.while_loop` stops
+as soon as the problem (under vmap: every problem of the batch) is converged.
 
 Variables are column-scaled (z = D x, D = diag ||W a_j||, as in `qpjax.solver`) and the rows
 are normalised to unit norm in z for the solve (the row scaling enters phase 1's objective
@@ -54,7 +59,11 @@ solution gives x with the relaxed right-hand side g + s*. Both closed forms carr
 weight ~sqrt(machine eps) (1e-8) around the answer so that they stay nonsingular; along
 directions the objective does not see (null(A) on the final face) the derivative is 0.
 Valid away from active-set changes (where x is not differentiable); checked against central
-differences in tests/test_rows.py.
+differences in tests/test_rows.py. The lexicographic rule itself can be discontinuous in G:
+for an exactly opposite conflicting pair (u <= a, -u <= -b with u = c^T x, a < b) the
+minimal violation does not depend on the variables outside c^T x; tilt one row of the pair and
+it depends on them by O(tilt), which sends them to their bounds (the violation comes first). Along perturbations that keep the pair opposite (rows +-J of one feature) it is
+continuous.
 
 **Non-finite input** (NaN/inf in A, b, weights, G; NaN or -inf in g; NaN bounds): the answer
 is the box point nearest to x0 (or to 0), flagged in `LsqInfo.nonfinite`; rows are ignored
@@ -478,7 +487,8 @@ def solve_lsq(A, b, lo, hi, G=None, g=None, weights=None, *, damping=0.0, x0=Non
   Infeasible rows follow the elastic rule of the module docstring: the box always holds, the
   row violation ||max(Gx - g, 0)|| (units of G, g) is minimised first, then the objective.
   One problem per call; batch with `jax.vmap`; differentiable (jvp, grad) through the final
-  active sets. G = None is `qpjax.solve_box_lsq` (same answer).
+  active sets. G = None forwards to `qpjax.solve_box_lsq` (its answer; info fields of the
+  rows are then empty).
 
   Args:
     A: (m, n) task matrix. b: (m,) desired task value.

@@ -7,6 +7,7 @@ with q = grad f(x) + G^T nu; docs/rows.md).
 """
 
 import itertools
+from unittest import mock
 
 import jax
 import jax.numpy as jnp
@@ -102,9 +103,36 @@ def _lsq(A, b, lo, hi, G, g, damping):
 
 
 # Compiling is the cost of these tests (seconds per program on a loaded 2-core CPU), so they
-# share few programs: one vmapped solve at the largest shape (every batch is padded to it), one
-# single-problem value-and-gradient, one single-problem box comparison.
-vsolve = jax.jit(jax.vmap(_lsq))
+# share three programs, compiled together in threads (conftest.compile_in_threads): one vmapped
+# solve at the largest shape (every batch is padded to it), one single-problem value-and-gradient,
+# one single-problem solve_box_lsq.
+_C = np.array([1.0, -2.0, 0.5, 3.0])
+
+
+def _loss(th):
+  x, info = _lsq(*th, 0.0)
+  return _C @ x, (x, info)
+
+
+PROGS = {}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _programs(compile_parallel):
+  th = _grad_case(False)
+  big = pad(th, *BIG)
+  jobs = {
+      "vsolve": (jax.jit(jax.vmap(_lsq)), tuple(np.stack([v] * B_BIG) for v in big) + (np.zeros(B_BIG),)),
+      "grad": (jax.jit(jax.value_and_grad(_loss, has_aux=True)), (th,)),
+      "box": (jax.jit(qpjax.solve_box_lsq), big[:4]),
+  }
+  PROGS.update(compile_parallel(jobs))
+  yield
+  PROGS.clear()
+
+
+def vsolve(*args):
+  return PROGS["vsolve"](*args)
 
 
 def pad(problem, m_pad, n_pad, p_pad):
@@ -238,19 +266,19 @@ def test_rows_off_equals_box_solver():
   x, info = _batch(probs, BIG, B_BIG)
   assert bool(jnp.all(info.converged))
 
-  @jax.jit
-  def both(A, b, lo, hi):  # G = None is solve_box_lsq itself
-    return qpjax.solve_box_lsq(A, b, lo, hi), qpjax.solve_lsq(A, b, lo, hi)
-
   for i, pr in enumerate(probs):
     A, b, lo, hi, G, g = pad(pr, *BIG)
-    (xb, ib), (xn, infon) = both(A, b, lo, hi)
-    np.testing.assert_array_equal(np.asarray(xn), np.asarray(xb))
-    assert bool(ib.converged) and infon.violation.shape == (0,)
+    xb, ib = PROGS["box"](A, b, lo, hi)
+    assert bool(ib.converged)
     fb = float(ib.objective)
     assert abs(float(info.objective[i]) - fb) <= 1e-9 * (fb + 1e-3 * 0.5 * b @ b)
     if pr[0].shape[0] >= pr[0].shape[1]:  # unique minimiser
       np.testing.assert_allclose(x[i], xb, atol=1e-7 * (1 + np.abs(xb).max()))
+  # G = None forwards the call to solve_box_lsq (traced, not compiled: a spy sees the call)
+  A, b, lo, hi = pad(probs[0], *BIG)[:4]
+  with mock.patch.object(qpjax.solver, "solve_box_lsq", wraps=qpjax.solver.solve_box_lsq) as spy:
+    out = jax.eval_shape(qpjax.solve_lsq, A, b, lo, hi)
+  assert spy.call_count == 1 and out[1].violation.shape == (0,)
 
 
 def test_elastic_rule():
@@ -342,13 +370,8 @@ def test_gradient_vs_central_differences(infeasible):
   along random directions of (A, b, lo, hi, G, g), with the final active sets unchanged at +-h;
   forward mode agrees with reverse mode; the single-problem solve equals the vmapped one."""
   theta = _grad_case(infeasible)
-  c = np.array([1.0, -2.0, 0.5, 3.0])
-
-  def loss(th):
-    x, info = _lsq(*th, 0.0)
-    return c @ x, (x, info)
-
-  (val, (x, info)), grads = jax.jit(jax.value_and_grad(loss, has_aux=True))(theta)
+  c = _C
+  (val, (x, info)), grads = PROGS["grad"](theta)
   assert bool(info.converged) and bool(jnp.any(info.active))
   assert bool(jnp.any(info.relaxed)) == infeasible
   rng = np.random.default_rng(2)
