@@ -4,7 +4,10 @@ One tiny sweep shape (6 episodes in chunks of 4, T = 8, two controllers) run thr
 uninterrupted, interrupted by --max-chunks and resumed; plus one subprocess on 4 forced host devices
 (chunks of 3, padded to 4, sharded) and one real multi-process run (2 processes x 2 CPU devices, a local
 coordinator, Gloo collectives) of one controller on the same chunks. A shared persistent compilation cache
-makes the in-process reruns (corrupt chunks, stamps) cheap.
+makes the in-process reruns (corrupt chunks, stamps) cheap. The 4-device subprocess compiles programs of its
+own (sharded over 4 devices: no cache hits), so it is started before the in-process run and runs alongside
+it; the in-process sweeps compile their two controllers in two threads (--compile-workers 2; the programs
+and results do not depend on it).
 """
 
 import hashlib
@@ -33,7 +36,7 @@ N_EP, STEPS = 6, 8
 
 def _args(out, cache, chunk=4, *extra):
   return ["--episodes", str(N_EP), "--chunk", str(chunk), "--steps", str(STEPS), "--controllers", CTRLS,
-          "--out", str(out), "--cache-dir", str(cache), "--compile-workers", "1", *extra]
+          "--out", str(out), "--cache-dir", str(cache), "--compile-workers", "2", *extra]
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +56,11 @@ def cache(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def full_run(tmp_path_factory, cache):
+def full_run(tmp_path_factory, cache, request):
+  """The uninterrupted in-process run; if a selected test needs `sharded_run`, its subprocess is started
+  first, so that it runs alongside."""
+  if any("sharded_run" in getattr(it, "fixturenames", ()) for it in request.session.items):
+    request.getfixturevalue("sharded_proc")
   out = tmp_path_factory.mktemp("full")
   assert sweep.main(_args(out, cache)) == 0
   return out
@@ -140,13 +147,30 @@ def _clean_env(**extra):
 
 
 @pytest.fixture(scope="module")
-def sharded_run(tmp_path_factory, cache):
-  """Chunks of 3 on 4 forced host devices of one process (padded to 4, sharded)."""
+def sharded_proc(tmp_path_factory, cache):
+  """Starts the 4-device sweep subprocess of `sharded_run` (it runs while the in-process fixtures run)."""
   out = tmp_path_factory.mktemp("sharded")
   env = _clean_env(XLA_FLAGS="--xla_force_host_platform_device_count=4")
-  r = subprocess.run([sys.executable, "-m", "experiments.sweep", *_args(out, cache, 3)], cwd=ROOT, env=env,
-                     capture_output=True, text=True, timeout=900)
-  assert r.returncode == 0, r.stderr[-3000:]
+  log = tmp_path_factory.mktemp("sharded_log") / "stderr.txt"
+  with open(log, "w") as err:  # a file, not a pipe: nobody reads while it runs
+    p = subprocess.Popen([sys.executable, "-m", "experiments.sweep", *_args(out, cache, 3)], cwd=ROOT, env=env,
+                         stdout=subprocess.DEVNULL, stderr=err, text=True)
+  yield p, out, log
+  if p.poll() is None:
+    p.kill()
+    p.wait()
+
+
+@pytest.fixture(scope="module")
+def sharded_run(sharded_proc):
+  """Chunks of 3 on 4 forced host devices of one process (padded to 4, sharded)."""
+  p, out, log = sharded_proc
+  try:
+    p.wait(timeout=900)
+  except subprocess.TimeoutExpired:
+    p.kill()
+    raise
+  assert p.returncode == 0, log.read_text()[-3000:]
   return out
 
 
@@ -251,10 +275,15 @@ def cfg():
 
 
 @pytest.fixture(scope="module")
-def drawn(scene, cfg):
-  f = sampling.make_sampler(scene, cfg)
+def default_sampler(scene, cfg):
+  """make_sampler of the default config; called at one batch size (16) only, so it compiles once."""
+  return sampling.make_sampler(scene, cfg)
+
+
+@pytest.fixture(scope="module")
+def drawn(default_sampler):
   key = jax.random.PRNGKey(3)
-  return f(key, jnp.arange(16)), f(key, jnp.arange(8, 24))
+  return default_sampler(key, jnp.arange(16)), default_sampler(key, jnp.arange(8, 24))
 
 
 def test_sampling_deterministic_per_index(drawn):
@@ -266,7 +295,7 @@ def test_sampling_deterministic_per_index(drawn):
 
 def test_sampling_feasible_and_in_range(scene, cfg, drawn):
   ep, fac = drawn[0]
-  obs = jax.vmap(lambda q: ibvs.observe(scene, q))(ep.q0)
+  obs = jax.jit(jax.vmap(lambda q: ibvs.observe(scene, q)))(ep.q0)  # one compile, not one per operation
   uv = np.asarray(obs.s).reshape(16, -1, 2)
   m = float(cfg.margin_px)
   assert np.all(np.asarray(obs.Z) > float(cfg.z_min))
@@ -319,9 +348,11 @@ def test_cli_config_file(tmp_path):
     sweep.parse_args(["--help"])
 
 
-def test_sampling_blocking_limit(scene):
+def test_sampling_blocking_limit(scene, default_sampler):
   """block_prob = 1: every episode has one of joints 1-4 limited (true = estimated) between q0 and the
-  target, on the target side, at block_min..block_max of the way; every other limit is the data sheet's."""
+  target, on the target side, at block_min..block_max of the way; every other limit is the data sheet's.
+  The default config's no-block check draws 16 episodes with the module's default sampler (its one compiled
+  shape; episodes 0-3 are those of a 4-episode draw, test_sampling_deterministic_per_index)."""
   cfg_b = sampling.make_config(block_prob=1.0, block_min=0.4, block_max=0.6)
   ep, fac = sampling.make_sampler(scene, cfg_b)(jax.random.PRNGKey(5), jnp.arange(16))
   f = lambda x: np.asarray(x)
@@ -339,7 +370,7 @@ def test_sampling_blocking_limit(scene):
     assert f(ep.limits.q_min[i])[j] < q0 < f(ep.limits.q_max[i])[j]
     frac = (new - q0) / (f(fac.q_target[i])[j] - q0)  # the target configuration is beyond the limit
     assert 0.4 - 1e-9 <= frac <= 0.6 + 1e-9
-  none = sampling.make_sampler(scene, sampling.make_config())(jax.random.PRNGKey(5), jnp.arange(4))[1]
+  none = default_sampler(jax.random.PRNGKey(5), jnp.arange(16))[1]
   assert np.all(f(none.block) == -1)
   with pytest.raises(QpjaxError, match="block_prob"):
     sampling.make_config(block_prob=2.0)
