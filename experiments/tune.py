@@ -47,6 +47,8 @@ gradient's contribution is the tuned row minus its start row.
     python -m experiments.tune                        # CPU-sized default (~3 min on 2 cores)
     python -m experiments.tune --preset gpu           # one GPU: 4,096 episodes per step, 32,768 held out
     python -m experiments.tune --bench                # compile time, peak memory, step time; then exit
+    python -m experiments.tune --phase train ...      # training and searches only -> train.json; then
+    python -m experiments.tune --phase heldout ...    # the held-out rows of it (two jobs of <= 10 minutes)
 
 Outputs go to ``--out`` (default ``results/tune_run``, not tracked); ``--docs NAME`` writes the JSON and
 table to results/tune/NAME/ and the figure to docs/figures/tune_NAME.png (tracked: update on purpose).
@@ -826,6 +828,9 @@ def build_parser():
   p.add_argument("--budget-s", type=float, default=None,
                  help="wall-time budget [s] from the start (compile included) for training and searches; the "
                       "held-out evaluation runs after it")
+  p.add_argument("--phase", choices=("all", "train", "heldout"), default="all",
+                 help="all; train (calibration, adam runs, searches -> train.json in the output folder, then "
+                      "exit); heldout (the held-out rows of the train.json there; same training arguments)")
   p.add_argument("--bench", action="store_true",
                  help="only measure: compile time, memory, gradient step time (and --check-grad); bench.json")
   p.add_argument("--bench-steps", type=int, default=3)
@@ -864,6 +869,99 @@ def _resolve(a):
   fast = (not gpu) if a.fast_compile == "auto" else a.fast_compile == "on"
   vfg = (not gpu) if a.value_fn == "auto" else a.value_fn == "grad"
   return samp, heads, mode, fast, vfg
+
+
+def _train(a, cfg, heads, models, fns, value_fn, batch_fn, sampler, k_calib, dual, cons, lo, hi, t_start, say):
+  """Calibration, the adam runs and the searches: (ref, dual, runs, searches)."""
+  B = a.batch
+  t0 = time.time()
+  calib = sampler(k_calib, jnp.arange(B))
+  _, aux = value_fn(cons, calib, dual)
+  w = np.asarray(aux.terms.worst)
+  ref = (float(w.mean()), float(topk_mean(jnp.asarray(w), cfg.alpha)))
+  dual = dual._replace(ref=jnp.asarray(ref, dual.ref.dtype),
+                       f_ref=jnp.asarray(float(np.mean(aux.terms.task)), dual.f_ref.dtype))
+  say(f"calibration ({time.time() - t0:.0f} s incl. compile): refs mean/top-k worst {ref[0]:.2e}/{ref[1]:.2e} "
+      f"rad, f_ref {float(dual.f_ref):.4f} s")
+  # --budget-s: training and searches end by t_start + budget (compile included); the adam runs share 3/4
+  # of what is left when training starts, equally; the searches the rest (their candidate count is the
+  # number of adam steps done, so they keep the same episode budget unless their own time runs out)
+  deadline = None if a.budget_s is None else t_start + a.budget_s
+  train_end = None if deadline is None else time.time() + 0.75 * max(deadline - time.time(), 0.0)
+  runs = {}
+  plan = [(m, s) for m in models for s in a.starts]
+  for i, (m, s) in enumerate(plan):
+    A, D, Ls = parse_start(s)
+    name = f"{m} {s}"
+    th0 = theta_from(A, D, Ls)
+    t0 = time.time()
+    run_end = None if train_end is None else t0 + max(train_end - t0, 0.0) / (len(plan) - i)
+    th, hist, dual_end = train_al(fns[m].grad, batch_fn, th0, steps=a.steps, lr=a.lr, lo=lo, hi=hi, dual=dual,
+                                  dual_lr=a.dual_lr, progress=not a.quiet, desc=f"adam {name}",
+                                  deadline=run_end)
+    runs[name] = dict(model=m, start=s, theta0=th0, theta=th, history=hist, seconds=time.time() - t0,
+                      mu_final=np.asarray(dual_end.mu).tolist())
+    if hist:
+      say(f"adam {name}: {len(hist)} steps, {time.time() - t0:.0f} s, f {hist[0]['f']:.3f} -> "
+          f"{hist[-1]['f']:.3f}, max c {max(hist[-1]['c_mean'], hist[-1]['c_worst']):+.2f}, "
+          f"mu {runs[name]['mu_final']}")
+  done_steps = sum(len(r["history"]) for r in runs.values())
+  n_search = a.search if a.search is not None else done_steps
+  searches = {}
+  if n_search > 0:
+    half = lambda: None if deadline is None else time.time() + 0.5 * max(deadline - time.time(), 0.0)
+    t0 = time.time()
+    rs = random_candidates(n_search, a.seed + 7, cons, list(heads))
+    recs, best = search(value_fn, batch_fn, rs, dual, progress=not a.quiet, desc="random search",
+                        deadline=half())
+    searches["random search"] = dict(records=recs, best=best, seconds=time.time() - t0)
+    t0 = time.time()
+    scales, gc = grid_candidates(n_search)
+    order = np.random.default_rng(a.seed + 11).permutation(len(gc))  # a cut-short grid still spans the range
+    recs, best = search(value_fn, batch_fn, [gc[i] for i in order], dual, progress=not a.quiet, desc="grid",
+                        deadline=deadline)
+    for r, i in zip(recs, order):
+      r["scale"] = scales[i]
+    searches["grid"] = dict(records=recs, best=best, seconds=time.time() - t0)
+
+  return ref, dual, runs, searches
+
+
+_TRAIN_KEYS = ("preset", "batch", "T", "substeps", "steps", "starts", "model", "heads", "mode", "lr", "rho",
+               "dual_lr", "soft", "alpha", "search", "seed", "float32", "budget_s")
+
+
+def _save_training(path, a, samp, heads, models, ref, dual, runs, searches, timing):
+  """train.json: what `--phase heldout` needs (and the record of the training phase)."""
+  os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+  js = dict(args={k: getattr(a, k) for k in _TRAIN_KEYS}, sampling=samp, heads=list(heads), models=models,
+            calibration=dict(ref_rad=list(ref), f_ref=float(dual.f_ref)), timing=timing,
+            runs={k: dict(r, theta0=np.asarray(r["theta0"]).tolist(), theta=np.asarray(r["theta"]).tolist())
+                  for k, r in runs.items()}, searches=searches)
+  with open(path, "w") as f:
+    json.dump(js, f, indent=1)
+
+
+def _load_training(path, a, samp, heads, models, dual):
+  """Reads train.json of an earlier `--phase train` with the same training arguments (else SystemExit)."""
+  if not os.path.exists(path):
+    raise SystemExit(f"--phase heldout: no {path} (run --phase train with the same --out/--docs first)")
+  with open(path) as f:
+    js = json.load(f)
+  now = dict(args={k: getattr(a, k) for k in _TRAIN_KEYS}, sampling=samp, heads=list(heads), models=models)
+  now = json.loads(json.dumps(now))  # tuples -> lists, as stored
+  diff = [k for k in now["args"] if js["args"].get(k) != now["args"][k]]
+  diff += [k for k in ("sampling", "heads", "models") if js[k] != now[k]]
+  if diff:
+    raise SystemExit(f"--phase heldout: {path} was trained with other {diff}: "
+                     + ", ".join(f"{k}={js['args'].get(k, js.get(k))!r}" for k in diff))
+  ref = tuple(js["calibration"]["ref_rad"])
+  dual = dual._replace(ref=jnp.asarray(ref, dual.ref.dtype),
+                       f_ref=jnp.asarray(js["calibration"]["f_ref"], dual.f_ref.dtype))
+  dt = jnp.float32 if a.float32 else jnp.float64
+  runs = {k: dict(r, theta0=jnp.asarray(r["theta0"], dt), theta=jnp.asarray(r["theta"], dt))
+          for k, r in js["runs"].items()}
+  return ref, dual, runs, js["searches"], js["timing"]
 
 
 def get_jvp(cfg: TuneConfig, scene=None) -> Compiled:
@@ -930,56 +1028,22 @@ def main(argv=None):
     return _bench(a, scene, cfg, fns[models[0]], batch_fn, cons, dual, frees[models[0]], info, t_start, say,
                   sampler)
 
-  # calibration: the conservative guess's smoothed crossings on a batch of its own stream -> references
-  t0 = time.time()
-  calib = sampler(k_calib, jnp.arange(B))
-  _, aux = value_fn(cons, calib, dual)
-  w = np.asarray(aux.terms.worst)
-  ref = (float(w.mean()), float(topk_mean(jnp.asarray(w), cfg.alpha)))
-  dual = dual._replace(ref=jnp.asarray(ref, dual.ref.dtype),
-                       f_ref=jnp.asarray(float(np.mean(aux.terms.task)), dual.f_ref.dtype))
-  say(f"calibration ({time.time() - t0:.0f} s incl. compile): refs mean/top-k worst {ref[0]:.2e}/{ref[1]:.2e} "
-      f"rad, f_ref {float(dual.f_ref):.4f} s")
-  # --budget-s: training and searches end by t_start + budget (compile included); the adam runs share 3/4
-  # of what is left when training starts, equally; the searches the rest (their candidate count is the
-  # number of adam steps done, so they keep the same episode budget unless their own time runs out)
-  deadline = None if a.budget_s is None else t_start + a.budget_s
-  train_end = None if deadline is None else time.time() + 0.75 * max(deadline - time.time(), 0.0)
-  runs = {}
-  plan = [(m, s) for m in models for s in a.starts]
-  for i, (m, s) in enumerate(plan):
-    A, D, Ls = parse_start(s)
-    name = f"{m} {s}"
-    th0 = theta_from(A, D, Ls)
-    t0 = time.time()
-    run_end = None if train_end is None else t0 + max(train_end - t0, 0.0) / (len(plan) - i)
-    th, hist, dual_end = train_al(fns[m].grad, batch_fn, th0, steps=a.steps, lr=a.lr, lo=lo, hi=hi, dual=dual,
-                                  dual_lr=a.dual_lr, progress=not a.quiet, desc=f"adam {name}",
-                                  deadline=run_end)
-    runs[name] = dict(model=m, start=s, theta0=th0, theta=th, history=hist, seconds=time.time() - t0,
-                      mu_final=np.asarray(dual_end.mu).tolist())
-    if hist:
-      say(f"adam {name}: {len(hist)} steps, {time.time() - t0:.0f} s, f {hist[0]['f']:.3f} -> "
-          f"{hist[-1]['f']:.3f}, max c {max(hist[-1]['c_mean'], hist[-1]['c_worst']):+.2f}, "
-          f"mu {runs[name]['mu_final']}")
+  out_dir, fig = a.out, os.path.join(a.out, "tune_curve.png")
+  if a.docs:
+    out_dir, fig = os.path.join("results", "tune", a.docs), os.path.join("docs", "figures", f"tune_{a.docs}.png")
+  train_file = os.path.join(out_dir, "train.json")
+  if a.phase == "heldout":
+    ref, dual, runs, searches, train_timing = _load_training(train_file, a, samp, heads, models, dual)
+    say(f"training from {train_file}: {len(runs)} adam runs, searches {sorted(searches)}")
+  else:
+    ref, dual, runs, searches = _train(a, cfg, heads, models, fns, value_fn, batch_fn, sampler, k_calib, dual,
+                                       cons, lo, hi, t_start, say)
+    train_timing = dict(total_s=time.time() - t_start, **info)
+    _save_training(train_file, a, samp, heads, models, ref, dual, runs, searches, train_timing)
+    say(f"wrote {train_file}")
+    if a.phase == "train":
+      return dict(runs=runs, searches=searches)
   done_steps = sum(len(r["history"]) for r in runs.values())
-  n_search = a.search if a.search is not None else done_steps
-  searches = {}
-  if n_search > 0:
-    half = lambda: None if deadline is None else time.time() + 0.5 * max(deadline - time.time(), 0.0)
-    t0 = time.time()
-    rs = random_candidates(n_search, a.seed + 7, cons, list(heads))
-    recs, best = search(value_fn, batch_fn, rs, dual, progress=not a.quiet, desc="random search",
-                        deadline=half())
-    searches["random search"] = dict(records=recs, best=best, seconds=time.time() - t0)
-    t0 = time.time()
-    scales, gc = grid_candidates(n_search)
-    order = np.random.default_rng(a.seed + 11).permutation(len(gc))  # a cut-short grid still spans the range
-    recs, best = search(value_fn, batch_fn, [gc[i] for i in order], dual, progress=not a.quiet, desc="grid",
-                        deadline=deadline)
-    for r, i in zip(recs, order):
-      r["scale"] = scales[i]
-    searches["grid"] = dict(records=recs, best=best, seconds=time.time() - t0)
 
   # held-out rows
   t0 = time.time()
@@ -1030,10 +1094,8 @@ def main(argv=None):
   timing = dict(total_s=time.time() - t_start, eval_s=t_eval, compiled=compiled,
                 grad_step_s_median=float(np.median(grad_steps)) if grad_steps else None,
                 train_s={k: r["seconds"] for k, r in runs.items()},
-                search_s={k: s["seconds"] for k, s in searches.items()}, **info)
-  out_dir, fig = a.out, os.path.join(a.out, "tune_curve.png")
-  if a.docs:
-    out_dir, fig = os.path.join("results", "tune", a.docs), os.path.join("docs", "figures", f"tune_{a.docs}.png")
+                search_s={k: s["seconds"] for k, s in searches.items()}, phase=a.phase,
+                training_phase=train_timing, **info)
   os.makedirs(out_dir, exist_ok=True)
   os.makedirs(os.path.dirname(fig), exist_ok=True)
   clean = lambda r: {k: v for k, v in r.items() if not k.startswith("_")}
