@@ -202,6 +202,7 @@ def _segment_distance(p, a, b):
 
 LimitsModel = Callable[[JointLimits, Any, PlantParams], JointLimits]
 ServoModel = Callable[[Any, PlantParams], dict]
+RowsModel = Callable[[ibvs.IbvsScene, jax.Array, jax.Array, Any, jax.Array], tuple]
 
 
 class StepResult(NamedTuple):
@@ -217,7 +218,7 @@ class StepResult(NamedTuple):
 def control_step(scene: ibvs.IbvsScene, controller: Callable, plant: Plant, limits: JointLimits,
                  params: PlantParams, state, qd_cmd, obs: ibvs.Observation, s_used, s_star, h, lam, *,
                  depth_scale=1.0, focal_scale=1.0, limits_model: LimitsModel | None = None,
-                 servo_model: ServoModel | None = None) -> StepResult:
+                 servo_model: ServoModel | None = None, rows_model: RowsModel | None = None) -> StepResult:
   """One control period (steps 3-5 of the module docstring): task from the measured features, controller,
   plant. Shared by `run_episode` and the rendered-image loop (`envs.render`).
 
@@ -227,12 +228,14 @@ def control_step(scene: ibvs.IbvsScene, controller: Callable, plant: Plant, limi
     obs: the true `ibvs.Observation` at state.q (its depths and Jacobian); s_used: the measured features the
       controller gets (m,) [px]; s_star: target features; h: period [s]; lam: IBVS gain [1/s].
     depth_scale, focal_scale: the controller's depth / focal-length estimate factors.
-    limits_model, servo_model: as `run_episode`.
+    limits_model, servo_model, rows_model: as `run_episode`.
   """
   A, b = ibvs.task(scene, obs, s_star, s=s_used, Z_est=obs.Z * depth_scale, f_est=scene.f * focal_scale,
                    lam=lam)
   lim = limits if limits_model is None else limits_model(limits, state, params)
   servo = {} if servo_model is None else servo_model(state, params)
+  if rows_model is not None:
+    servo = dict(servo, **dict(zip(("G", "g"), rows_model(scene, s_used, A, h, qd_cmd))))
   qd, info = controller(lim, state.q, qd_cmd, A, b, h, J=obs.kin.jac, **servo)
   new_state, events = plant.step(state, qd, h, params)
   return StepResult(qd=qd, info=info, state=new_state, events=events)
@@ -311,7 +314,8 @@ class _Carry(NamedTuple):
 
 def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: int, plant: Plant | None = None,
                 tol_px: float = 1.0, stride: int = 0, limits_model: LimitsModel | None = None,
-                servo_model: ServoModel | None = None) -> tuple[Metrics, Trace | None]:
+                servo_model: ServoModel | None = None,
+                rows_model: RowsModel | None = None) -> tuple[Metrics, Trace | None]:
   """Run one episode of T control steps (jittable; vmap over `ep` for a batch).
 
   Args:
@@ -326,6 +330,10 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
       controller gets at each step (state-dependent estimates); default: `ep.limits` every step.
     servo_model: optional `(plant_state, plant_params) -> dict` of extra controller keywords at each step
       (e.g. ``lag`` and ``qd_meas`` of `qpjax.qp_control`); default: none.
+    rows_model: optional `(scene, s_used, A, h, qd_prev) -> (G, g)`, linear inequality rows G qd <= g on the
+      command built from the measured features, the task matrix and the previous command at each step (e.g. `envs.fov.fov_model`: keep
+      the features in the image), passed to the controller as ``G=``, ``g=`` (the controller must take them,
+      as `qpjax.qp_control` does); default: none.
 
   Returns:
     (Metrics, Trace or None).
@@ -354,7 +362,7 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
     s_used = jnp.where(ep.latency > 0.5, c.s_prev, s_meas)
     r = control_step(scene, controller, plant, ep.limits, params, c.plant, c.qd_cmd, obs, s_used, ep.s_star, h,
                      ep.lam, depth_scale=ep.depth_scale, focal_scale=ep.focal_scale, limits_model=limits_model,
-                     servo_model=servo_model)
+                     servo_model=servo_model, rows_model=rows_model)
     image = image_terms(obs)
     acc = _acc_update(c.acc, t, T, tol_px, ep.true_limits, h, image, r, c.qd_cmd,
                       all_finite(r.qd, obs.s, r.state.q))
@@ -380,12 +388,12 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
 
 def make_runner(scene: ibvs.IbvsScene, controller: Callable, *, T: int, plant: Plant | None = None,
                 tol_px: float = 1.0, stride: int = 0, batched: bool = True,
-                limits_model: LimitsModel | None = None,
-                servo_model: ServoModel | None = None) -> Callable[[Episode], tuple]:
+                limits_model: LimitsModel | None = None, servo_model: ServoModel | None = None,
+                rows_model: RowsModel | None = None) -> Callable[[Episode], tuple]:
   """A jitted `episodes -> (Metrics, Trace | None)`; vmapped over a leading batch axis when `batched`.
 
   Compile once per (T, batch shape); reuse the returned function.
   """
   fn = functools.partial(run_episode, scene, controller, T=T, plant=plant, tol_px=tol_px, stride=stride,
-                         limits_model=limits_model, servo_model=servo_model)
+                         limits_model=limits_model, servo_model=servo_model, rows_model=rows_model)
   return jax.jit(jax.vmap(fn) if batched else fn)

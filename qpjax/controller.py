@@ -19,6 +19,7 @@ import jax.numpy as jnp
 from qpjax.bounds import velocity_bounds
 from qpjax.errors import QpjaxError
 from qpjax.limits import JointLimits
+from qpjax.rows import solve_lsq
 from qpjax.solver import DEFAULT_EPS, DEFAULT_ITERS, solve_box_lsq
 
 
@@ -36,6 +37,8 @@ class ControlInfo(NamedTuple):
     fallback: () bool, a non-finite input (q, qd_prev, A, b) was replaced: the
       command is the box point nearest to qd_prev (decelerating joints whose
       position is unknown).
+    relaxed: () bool, with rows (G, g): some rows could not hold inside the box and
+      were relaxed by `qpjax.solve_lsq`'s elastic rule (False without rows).
   """
 
   lo: jax.Array
@@ -49,11 +52,13 @@ class ControlInfo(NamedTuple):
   exact: jax.Array
   iterations: jax.Array
   fallback: jax.Array
+  relaxed: jax.Array
 
 
 def qp_control(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, weights=None,
                eps: float = DEFAULT_EPS, iters: int = DEFAULT_ITERS, variant: str = "paper",
-               active0=None, decel=None, lag=None, qd_meas=None, drift=None, damping: float = 0.0):
+               active0=None, decel=None, lag=None, qd_meas=None, drift=None, damping: float = 0.0,
+               G=None, g=None):
   """One control step of the QP controller (Ellekilde et al. 2007).
 
   Args:
@@ -89,6 +94,10 @@ def qp_control(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, weights=None
       in the box. The minimiser is then unique, and so is its derivative: pass it (e.g.
       1e-4) when differentiating through a redundant task (m < n), where the undamped
       minimiser is not unique once joints sit at a bound.
+    G, g: optional linear inequality rows G qd <= g, (p, n) and (p,), besides the box (e.g.
+      the field-of-view rows of `envs.fov`); solved with `qpjax.solve_lsq` (its elastic
+      rule: the box always holds, rows that cannot are relaxed minimally; ``eps`` and
+      ``active0`` do not apply; ``iters`` caps each of its two phases).
 
   Returns:
     (qd, info): qd (n,) inside the box and finite; info a `ControlInfo`.
@@ -109,10 +118,29 @@ def qp_control(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, weights=None
                                      qd_meas=qd_meas, drift=drift)
   qd_prev = jnp.asarray(qd_prev)
   x0 = jnp.where(jnp.isfinite(qd_prev), qd_prev, 0.0)
-  qd, sinfo = solve_box_lsq(A, b, lo, hi, weights=weights, eps=eps, iters=iters, x0=x0,
-                            active0=active0, damping=damping)
+  if (G is None) != (g is None):
+    raise QpjaxError("qp_control: pass both G and g (linear inequality rows) or neither")
+  if G is None:
+    qd, sinfo = solve_box_lsq(A, b, lo, hi, weights=weights, eps=eps, iters=iters, x0=x0,
+                              active0=active0, damping=damping)
+    exact, relaxed = sinfo.exact, jnp.zeros((), bool)
+  else:
+    if active0 is not None:
+      raise QpjaxError("qp_control: active0 (a warm start of the box solver) does not apply with rows G, g")
+    qd, sinfo = solve_lsq(A, b, lo, hi, G, g, weights=weights, damping=damping, x0=x0, iters=iters)
+    exact, relaxed = _realised(A, b, weights, qd, sinfo.nonfinite), jnp.any(sinfo.relaxed)
   info = ControlInfo(lo=lo, hi=hi, lo_by=binfo.lo_by, hi_by=binfo.hi_by,
                      at_lower=sinfo.at_lower, at_upper=sinfo.at_upper,
-                     residual=sinfo.residual, objective=sinfo.objective, exact=sinfo.exact,
-                     iterations=sinfo.iterations, fallback=sinfo.nonfinite | binfo.nonfinite)
+                     residual=sinfo.residual, objective=sinfo.objective, exact=exact,
+                     iterations=sinfo.iterations, fallback=sinfo.nonfinite | binfo.nonfinite,
+                     relaxed=relaxed)
   return qd, info
+
+
+def _realised(A, b, weights, x, bad):
+  """||W(Ax - b)|| <= rtol ||W b|| (rtol 1e-4, float32 1e-3): `SolveInfo.exact`'s test."""
+  w = jnp.ones(A.shape[0], x.dtype) if weights is None else jnp.asarray(weights, x.dtype)
+  r = w * (A.astype(x.dtype) @ x - jnp.asarray(b, x.dtype))
+  wb = w * jnp.asarray(b, x.dtype)
+  rtol = 1e-4 if x.dtype == jnp.float64 else 1e-3
+  return (r @ r <= rtol * rtol * jnp.maximum(wb @ wb, jnp.finfo(x.dtype).tiny)) & ~bad
