@@ -24,6 +24,7 @@ Both are pure functions of pytrees; batching by `jax.vmap`.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -214,6 +215,20 @@ def lag_plant(tau) -> Plant:
   return Plant(init=init, step=step, name="lag")
 
 
+SATURATION_RTOL = 1e-9  # a joint is torque-saturated at |torque| >= (1 - this) x its limit (rounding)
+
+
+def torque_saturated(qfrc_actuator: jax.Array, torque_limits: jax.Array) -> jax.Array:
+  """(n,) bool: the actuator torque reached its limit, |qfrc_actuator| >= (1 - SATURATION_RTOL) torque_limits."""
+  return jnp.abs(qfrc_actuator) >= torque_limits * (1.0 - SATURATION_RTOL)
+
+
+def substeps_for(robot: Robot, h) -> int:
+  """The fewest physics steps per control period h [s] with each at most the robot's MJCF timestep:
+  max(1, ceil(h / timestep)), the ratio rounded down by 1e-9 first so that h = 0.01 s at 0.002 s gives 5, not 6."""
+  return max(1, math.ceil(float(h) / robot.timestep - 1e-9))
+
+
 def dynamic_period(model: mjx.Model, data: mjx.Data, qd_cmd: jax.Array, h, *, n_substeps: int,
                    torque_limits: jax.Array | None = None):
   """Advance the MJX model by one control period h [s] in `n_substeps` (static) equal physics steps.
@@ -234,7 +249,7 @@ def dynamic_period(model: mjx.Model, data: mjx.Data, qd_cmd: jax.Array, h, *, n_
     d, top, bottom, sat = c
     d = mjx.step(model, d)
     if tl is not None:  # the force mjx.step applied, computed at the substep's start
-      sat = sat | (jnp.abs(d.qfrc_actuator) >= tl * (1.0 - 1e-9))
+      sat = sat | torque_saturated(d.qfrc_actuator, tl)
     return (d, jnp.maximum(top, d.qpos), jnp.minimum(bottom, d.qpos), sat), None
 
   c0 = (data, data.qpos, data.qpos, jnp.zeros(data.qpos.shape, bool))

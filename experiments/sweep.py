@@ -51,8 +51,7 @@ run with the same shapes skips compilation.
 
 from __future__ import annotations
 
-import argparse
-import concurrent.futures
+import dataclasses
 import functools
 import hashlib
 import io
@@ -64,6 +63,7 @@ import sys
 import tempfile
 import time
 import zipfile
+from typing import Any
 
 import numpy as np
 
@@ -72,16 +72,11 @@ from experiments import _provenance
 from qpjax.errors import QpjaxError
 
 PROG = "python -m experiments.sweep"
-DEFAULTS = dict(episodes=512, steps=150, chunk=256, plant="kinematic", substeps=0,
-                controllers="qp,inverse_jacobian,wln,gpm,iterative_gpm", out="results/sweep", seed=0, tol_px=1.0,
-                float32=False, cache_dir=os.path.expanduser("~/.cache/qpjax/xla"), compile_workers=2,
-                max_chunks=0, distributed=False, preset="mixture", sampling={})
 # Sampling presets (`--preset`): the base that --config's "sampling" and --set override. "mixture" (the
 # default): envs.sampling.MIXTURE -- a quarter of the episodes each with a blocking limit, a start near a limit
 # and a target near the boundary singularity, IBVS gains up to 3x -- so that the default run separates the
 # controllers; "plain": envs.sampling.DEFAULTS alone (the runs documented before the mixture existed).
 PRESETS = ("mixture", "plain")
-CONFIG_TYPES = dict(controllers=(str, list), tol_px=float)  # other keys: the type of their default
 PLANTS = ("kinematic", "dynamic")
 
 FACTORS = ("accel_ratio", "depth_scale", "focal_scale", "noise_std", "latency", "payload", "h", "start_err",
@@ -97,28 +92,49 @@ _warn = functools.partial(_cli.warn, PROG)
 
 # ----------------------------------------------------------------------------------------------- arguments
 
-def _sampling_types() -> dict:
-  from envs import sampling
-  return {k: (int if isinstance(v, int) and not isinstance(v, bool) else float) for k, v in sampling.DEFAULTS.items()}
+S = _cli.setting
 
 
-def _check_sampling(where: str, samp) -> dict:
-  """Field names and value types of a sampling override dict (values are range-checked by
-  `envs.sampling.make_config` in `run`)."""
-  if not isinstance(samp, dict):
-    raise QpjaxError(f"{where} must be an object of sampling fields, got {samp!r}")
-  types = _sampling_types()
-  out = {}
-  for k, v in samp.items():
-    if k in ("q_home", "q_stretch"):
-      if not (isinstance(v, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
-        raise QpjaxError(f"{where}.{k} must be a list of numbers, got {v!r}")
-      out[k] = [float(x) for x in v]
-    elif k not in types:
-      raise QpjaxError(f"{where}.{k}: unknown sampling field; known: {sorted(types) + ['q_home', 'q_stretch']}")
-    else:
-      out[k] = _cli.check_value(f"{where}.{k}", v, types[k])
-  return out
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+  """The settings of a sweep (`python -m experiments.sweep --help`; a --config file takes the same keys and
+  "sampling": {field: value}). Resolved by `parse_args`: ``sampling`` is then the whole override dict (the
+  preset's base, the file's "sampling", --set), ``set`` is empty."""
+
+  episodes: int = S(512, "number of episodes")
+  steps: int = S(150, "control steps T per episode")
+  chunk: int = S(256, "episodes per chunk")
+  plant: str = S("kinematic", "kinematic (ramp) or dynamic (MJX)", choices=PLANTS)
+  preset: str = S("mixture", "sampling base that --set overrides: mixture (default: blocking limits, starts near "
+                  "limits, targets near the singularity, fast tasks; envs.sampling.MIXTURE) or plain "
+                  "(envs.sampling.DEFAULTS)", choices=PRESETS)
+  substeps: int = S(0, "dynamic plant physics steps per period (0: the fewest of at most the MJCF timestep, "
+                    "envs.plants.substeps_for(robot, h_max))")
+  controllers: str = S("qp,inverse_jacobian,wln,gpm,iterative_gpm", "comma-separated names (a config file may "
+                       "give a list)", sep=",")
+  out: str = S("results/sweep", "output folder")
+  seed: int = S(0, "PRNG seed of the episode stream")
+  tol_px: float = S(1.0, "success tolerance [px]")
+  float32: bool = S(False, "single precision (default: float64)")
+  cache_dir: str = S(os.path.expanduser("~/.cache/qpjax/xla"), "persistent compilation cache ('' = off)")
+  compile_workers: int = S(2, "parallel compiles")
+  max_chunks: int = S(0, "stop after writing this many chunk files (0 = all; for tests / time slicing)")
+  distributed: bool = S(False, "multi-process: envs.sharding.initialize_distributed() (docs/sweep_runs.md)")
+  coordinator: str | None = S(None, "with --distributed: coordinator HOST:PORT (default: JAX_COORDINATOR_ADDRESS "
+                              "or the cluster's)", config=False)
+  num_processes: int | None = S(None, "with --distributed: process count", config=False)
+  process_id: int | None = S(None, "with --distributed: this process's id", config=False)
+  set: tuple[str, ...] = S((), "envs.sampling.SamplingConfig overrides, e.g. accel_ratio_min=1 noise_max=0",
+                           nargs="*", metavar="FIELD=VALUE", config=False)
+  report_only: bool = S(False, "only rebuild the report from OUT/chunks", config=False)
+  sampling: dict = S(default_factory=dict, help="sampling overrides (config file only)", check=_cli.check_sampling)
+
+
+CLI = _cli.Program(SweepConfig, PROG, __doc__.split("\n\n")[0],
+                   config_help="JSON file with any of the settings below by field name (tol_px for --tol-px; not "
+                               "the --distributed launch flags, --set or --report-only) and 'sampling': {field: "
+                               "value}; flags given override it")
+DEFAULTS = _cli.to_json(SweepConfig())  # the config-file keys and their defaults
 
 
 def split_controller(name: str) -> tuple[str, str | None]:
@@ -160,89 +176,37 @@ def check_controllers(names) -> None:
       raise QpjaxError(f"--controllers {n}: servo models (lag) need the QP controller")
 
 
-def parse_args(argv=None) -> argparse.Namespace:
-  """Flags override the JSON --config file, which overrides DEFAULTS.
+def parse_args(argv=None) -> SweepConfig:
+  """The resolved settings: flags override the JSON --config file, which overrides the defaults; the sampling
+  overrides are the preset's base (mixture: `envs.sampling.MIXTURE`), then the file's "sampling", then --set.
 
   Raises:
     SystemExit(2): a malformed flag (one line on stderr). QpjaxError: a bad --config file, --set item,
     controller name or value, naming the flag or field.
   """
-  p = _cli.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
-                          formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--config", help="JSON file with any of the keys below (and 'sampling': {field: value})")
-  p.add_argument("--episodes", type=int, help=f"number of episodes (default {DEFAULTS['episodes']})")
-  p.add_argument("--steps", type=int, help=f"control steps T per episode (default {DEFAULTS['steps']})")
-  p.add_argument("--chunk", type=int, help=f"episodes per chunk (default {DEFAULTS['chunk']})")
-  p.add_argument("--plant", choices=PLANTS, help="kinematic (ramp) or dynamic (MJX)")
-  p.add_argument("--preset", choices=PRESETS,
-                 help="sampling base that --set overrides: mixture (default: blocking limits, starts near limits, "
-                      "targets near the singularity, fast tasks; envs.sampling.MIXTURE) or plain "
-                      "(envs.sampling.DEFAULTS)")
-  p.add_argument("--substeps", type=int, help="dynamic plant physics steps per period (0: ceil(h_max/2ms))")
-  p.add_argument("--controllers", help=f"comma-separated names (default {DEFAULTS['controllers']})")
-  p.add_argument("--out", help=f"output folder (default {DEFAULTS['out']})")
-  p.add_argument("--seed", type=int, help="PRNG seed of the episode stream (default 0)")
-  p.add_argument("--tol-px", dest="tol_px", type=float, help="success tolerance [px] (default 1)")
-  p.add_argument("--float32", action="store_true", default=None, help="single precision (default: float64)")
-  p.add_argument("--cache-dir", dest="cache_dir", help="persistent compilation cache ('' = off)")
-  p.add_argument("--compile-workers", dest="compile_workers", type=int, help="parallel compiles (default 2)")
-  p.add_argument("--max-chunks", dest="max_chunks", type=int,
-                 help="stop after writing this many chunk files (0 = all; for tests / time slicing)")
-  p.add_argument("--distributed", action="store_true", default=None,
-                 help="multi-process: envs.sharding.initialize_distributed() (docs/sweep_runs.md)")
-  p.add_argument("--coordinator", help="with --distributed: coordinator HOST:PORT (default: "
-                 "JAX_COORDINATOR_ADDRESS or the cluster's)")
-  p.add_argument("--num-processes", dest="num_processes", type=int, help="with --distributed: process count")
-  p.add_argument("--process-id", dest="process_id", type=int, help="with --distributed: this process's id")
-  p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
-                 help="envs.sampling.SamplingConfig overrides, e.g. accel_ratio_min=1 noise_max=0")
-  p.add_argument("--report-only", action="store_true", help="only rebuild the report from OUT/chunks")
-  a = p.parse_args(argv)
-  cfg = dict(DEFAULTS)
-  if a.config:
-    cfg.update(_cli.load_config(a.config, DEFAULTS, CONFIG_TYPES))
-  for k in DEFAULTS:
-    v = getattr(a, k, None)
-    if v is not None and k != "sampling":
-      cfg[k] = v
-  where = f"--config {a.config}: sampling" if a.config else "sampling"
-  samp = _check_sampling(where, cfg.get("sampling") or {}) if cfg.get("sampling") else {}
+  r = CLI.parse(argv)
+  a = r.settings
+  samp = dict(a.sampling)
   if a.set:
-    samp.update(_cli.parse_assignments(a.set, _sampling_types(), "--set"))
-  cfg["sampling"] = samp
-  if isinstance(cfg["controllers"], list):
-    if not all(isinstance(c, str) for c in cfg["controllers"]):
-      raise QpjaxError(f"--config {a.config}: controllers must be a list of names, got {cfg['controllers']!r}")
-    cfg["controllers"] = ",".join(cfg["controllers"])
-  def src(k):  # where a value came from, for the error message
-    flag = "--" + k.replace("_", "-")
-    return flag if getattr(a, k, None) is not None or not a.config else f"--config {a.config}: {k}"
-
-  if cfg["plant"] not in PLANTS:
-    raise QpjaxError(f"{src('plant')} must be one of {list(PLANTS)}, got {cfg['plant']!r}")
-  if cfg["preset"] not in PRESETS:
-    raise QpjaxError(f"{src('preset')} must be one of {list(PRESETS)}, got {cfg['preset']!r}")
-  if cfg["preset"] == "mixture":
+    samp.update(_cli.parse_assignments(a.set, _cli.sampling_types(), "--set"))
+  if a.preset == "mixture":
     from envs import sampling as _sampling
-    cfg["sampling"] = {**_sampling.MIXTURE, **cfg["sampling"]}
+    samp = {**_sampling.MIXTURE, **samp}
   for k, lo in (("episodes", 1), ("steps", 1), ("chunk", 1), ("substeps", 0), ("compile_workers", 1),
-                ("max_chunks", 0)):
-    if cfg[k] < lo:
-      raise QpjaxError(f"{src(k)} must be >= {lo}, got {cfg[k]}")
-  if not (math.isfinite(cfg["tol_px"]) and cfg["tol_px"] > 0):
-    raise QpjaxError(f"{src('tol_px')} must be > 0, got {cfg['tol_px']}")
-  if not cfg["out"]:
-    raise QpjaxError(f"{src('out')} must not be empty")
-  if a.num_processes is not None and a.num_processes < 1:
-    raise QpjaxError(f"--num-processes must be >= 1, got {a.num_processes}")
-  if a.process_id is not None and a.process_id < 0:
-    raise QpjaxError(f"--process-id must be >= 0, got {a.process_id}")
-  launch = dict(coordinator=a.coordinator, num_processes=a.num_processes, process_id=a.process_id)
-  if any(v is not None for v in launch.values()):
-    cfg["distributed"] = True
+                ("max_chunks", 0), ("num_processes", 1), ("process_id", 0)):
+    v = getattr(a, k)
+    if v is not None and v < lo:
+      raise QpjaxError(f"{r.where(k)} must be >= {lo}, got {v}")
+  if not (math.isfinite(a.tol_px) and a.tol_px > 0):
+    raise QpjaxError(f"{r.where('tol_px')} must be > 0, got {a.tol_px}")
+  if not a.out:
+    raise QpjaxError(f"{r.where('out')} must not be empty")
+  launch = (a.coordinator, a.num_processes, a.process_id)
+  a = dataclasses.replace(a, sampling=samp, set=(),
+                          distributed=a.distributed or any(v is not None for v in launch))
   if not a.report_only:
-    check_controllers([c for c in cfg["controllers"].split(",") if c])
-  return argparse.Namespace(**cfg, **launch, report_only=a.report_only)
+    check_controllers([c for c in a.controllers.split(",") if c])
+  return a
 
 
 # ----------------------------------------------------------------------------------------------- files
@@ -453,8 +417,6 @@ def _process_local(robot):
   """`robot` with its MJX model on this process's first device. `mjx.put_model(m)` (envs.robots.load_robot)
   places it on `jax.devices()[0]`, which in a multi-process run belongs to process 0: the other processes
   would hold a model they can't address ("Closing over jax.Array that spans non-addressable devices")."""
-  import dataclasses
-
   import jax
   from mujoco import mjx
   if jax.process_count() == 1:
@@ -503,26 +465,42 @@ def _plan(args, names, stamp, n_chunks) -> dict:
   return dict(pairs=pairs, remaining=remaining, error=None)
 
 
-def run(args: argparse.Namespace) -> dict:
-  """Run (or resume) the sweep; returns the timing dict. Process 0 writes chunks, the manifest, timing.json
-  and the report.
+@dataclasses.dataclass(frozen=True)
+class Setup:
+  """What a run builds before its first chunk (`setup`): the controllers (names and their '@' models), the
+  scene, the sampling configuration, the plant and the stamp of the settings and code."""
+
+  names: list
+  split: dict  # name -> (controller, model spec)
+  models: dict  # name -> (limits model, servo model) of envs.dynamics.make_models
+  scene: Any
+  sampling: Any  # envs.sampling.SamplingConfig
+  substeps: int
+  plant: Any
+  code: dict
+  stamp: dict
+
+  @property
+  def n_chunks(self) -> int:
+    return -(-self.stamp["episodes"] // self.stamp["chunk"])
+
+
+def setup(args: SweepConfig) -> Setup:
+  """Stage 1: JAX settings (x64, compilation cache, multi-process start), the scene, models, sampling
+  configuration (range-checked), plant and stamp.
 
   Raises:
-    QpjaxError: bad settings or sampling values, a stamp mismatch (`compare_stamps`).
+    QpjaxError: a bad controller name or sampling value.
   """
   import jax
   if args.distributed:
     from envs import sharding as _sh
-    _sh.initialize_distributed(getattr(args, "coordinator", None), getattr(args, "num_processes", None),
-                               getattr(args, "process_id", None))
+    _sh.initialize_distributed(args.coordinator, args.num_processes, args.process_id)
   jax.config.update("jax_enable_x64", not args.float32)
   if args.cache_dir:
     jax.config.update("jax_compilation_cache_dir", args.cache_dir)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-  from tqdm import tqdm
-
-  import qpjax
-  from envs import dynamics, ibvs, plants, robots, runner, sampling, sharding
+  from envs import dynamics, ibvs, plants, robots, sampling
 
   names = [c for c in args.controllers.split(",") if c]
   check_controllers(names)
@@ -531,98 +509,140 @@ def run(args: argparse.Namespace) -> dict:
   models = {c: dynamics.make_models(scene.robot, spec) for c, (_, spec) in split.items()}
   cfg = sampling.make_config(**args.sampling)
   sampling.check_config(scene, cfg)
-  # default: physics steps of at most the MJCF timestep (the 1e-9 absorbs rounding of h_max / timestep)
-  substeps = args.substeps or max(1, math.ceil(float(cfg.h_max) / scene.robot.timestep - 1e-9))
+  substeps = args.substeps or plants.substeps_for(scene.robot, cfg.h_max)
   plant = (plants.kinematic_plant("ramp") if args.plant == "kinematic"
            else plants.dynamic_plant(scene.robot, n_substeps=substeps))
-
-  main_proc = jax.process_index() == 0
   code = running_code()
   stamp = make_stamp(args, sampling.config_to_dict(cfg), substeps, code)
-  n_chunks = -(-args.episodes // args.chunk)
-  plan = None
-  if main_proc:
+  return Setup(names, split, models, scene, cfg, substeps, plant, code, stamp)
+
+
+def plan(args: SweepConfig, st: Setup) -> dict:
+  """Stage 2: process 0 checks / writes the stamp and the existing chunks (`_plan`) and tells every process
+  {pairs: [(chunk, controller)] to run, remaining: the pairs --max-chunks leaves for later}.
+
+  Raises:
+    QpjaxError: a stamp mismatch, an unusable --out (on every process of a multi-process run).
+  """
+  import jax
+  from envs import sharding
+  out = None
+  if jax.process_index() == 0:
     try:
-      plan = _plan(args, names, stamp, n_chunks)
+      out = _plan(args, st.names, st.stamp, st.n_chunks)
     except QpjaxError as e:
       if jax.process_count() == 1:
         raise
-      plan = dict(pairs=[], remaining=0, error=str(e))
-  plan = sharding.broadcast_json(plan)
-  if plan["error"]:
-    raise QpjaxError(plan["error"])
-  pairs = [(int(c), n) for c, n in plan["pairs"]]
+      out = dict(pairs=[], remaining=0, error=str(e))
+  out = sharding.broadcast_json(out)
+  if out["error"]:
+    raise QpjaxError(out["error"])
+  return dict(pairs=[(int(c), n) for c, n in out["pairs"]], remaining=out["remaining"])
+
+
+class Programs:
+  """The sharded programs of a run: the episode sampler and one runner per controller in `needed`, each
+  compiled once (`compile`), with compile / run seconds and episode counts in `timing` (per controller and
+  "_sampler")."""
+
+  def __init__(self, args: SweepConfig, st: Setup, needed: list):
+    import jax
+
+    import qpjax
+    from envs import runner, sampling, sharding
+    self.args, self.needed = args, needed
+    self.mesh = sharding.episode_mesh()
+    self.B = sharding.padded_size(args.chunk, self.mesh)
+    self.key = jax.random.PRNGKey(args.seed)
+    self.sampler = sharding.shard_batched(lambda k, idx: sampling.sample_episodes(st.scene, st.sampling, k, idx),
+                                          self.mesh, n_replicated=1)
+    self.runners = {n: sharding.shard_batched(jax.vmap(functools.partial(
+        runner.run_episode, st.scene, qpjax.CONTROLLERS[st.split[n][0]], T=args.steps, plant=st.plant,
+        tol_px=args.tol_px, limits_model=st.models[n][0], servo_model=st.models[n][1])), self.mesh)
+        for n in needed}
+    self.timing = {n: dict(compile_s=0.0, run_s=0.0, episodes=0) for n in st.names + ["_sampler"]}
+    self.compiled = {}
+
+  def valid(self, c: int) -> int:
+    """Episodes of chunk c (the last one may be short; the padding up to B is dropped)."""
+    return min(self.args.chunk, self.args.episodes - c * self.args.chunk)
+
+  def indices(self, c: int):
+    from envs import sharding
+    start = c * self.args.chunk
+    return sharding.global_array(np.arange(start, start + self.B, dtype=np.int32), self.mesh)
+
+  def sample(self, c: int):
+    """(episodes (sharded), factors (gathered)) of chunk c."""
+    import jax
+    from envs import sharding
+    t = time.perf_counter()
+    eps, fac = self.compiled["_sampler"](self.key, self.indices(c))
+    jax.block_until_ready(eps)
+    self.timing["_sampler"]["run_s"] += time.perf_counter() - t
+    self.timing["_sampler"]["episodes"] += self.valid(c)
+    return eps, sharding.gather(fac)
+
+  def compile(self, c0: int, progress: bool):
+    """Compile the sampler on chunk c0, sample it, then compile every needed runner on those episodes
+    (--compile-workers threads); returns (c0, episodes, factors) to reuse."""
+    import concurrent.futures
+
+    from tqdm import tqdm
+
+    def compile_one(fn, *a):
+      t = time.perf_counter()
+      c = fn.lower(*a).compile()
+      return c, time.perf_counter() - t
+
+    bar = tqdm(total=1 + len(self.needed), unit="program", desc="compile", disable=not progress)
+    bar.set_postfix_str("sampler")
+    self.compiled["_sampler"], self.timing["_sampler"]["compile_s"] = compile_one(self.sampler, self.key,
+                                                                                  self.indices(c0))
+    bar.update(1)
+    first = (c0, *self.sample(c0))
+    with concurrent.futures.ThreadPoolExecutor(max(1, self.args.compile_workers)) as pool:
+      futures = {pool.submit(compile_one, self.runners[n], first[1]): n for n in self.needed}
+      bar.set_postfix_str(", ".join(self.needed))
+      for f in concurrent.futures.as_completed(futures):
+        n = futures[f]
+        self.compiled[n], self.timing[n]["compile_s"] = f.result()
+        bar.update(1)
+        bar.set_postfix_str(f"{n} done")
+    bar.close()
+    return first
+
+  def run(self, n: str, c: int, eps):
+    """Controller n's metrics on chunk c's episodes (gathered to every process)."""
+    import jax
+    from envs import sharding
+    t = time.perf_counter()
+    m, _ = self.compiled[n](eps)
+    jax.block_until_ready(m)
+    self.timing[n]["run_s"] += time.perf_counter() - t
+    self.timing[n]["episodes"] += self.valid(c)
+    return sharding.gather(m)
+
+
+def run_chunks(args: SweepConfig, st: Setup, progs: Programs, pairs: list, first) -> None:
+  """Stage 4: every (chunk, controller) pair, chunk by chunk (each chunk sampled once); process 0 writes each
+  chunk's npz atomically and its entry in the manifest after it."""
+  import jax
+  from tqdm import tqdm
+  main_proc = jax.process_index() == 0
   todo = {}
   for c, n in pairs:
     todo.setdefault(c, []).append(n)
-  needed = [n for n in names if any(n == m for _, m in pairs)]
-
-  mesh = sharding.episode_mesh()
-  B = sharding.padded_size(args.chunk, mesh)
-  key = jax.random.PRNGKey(args.seed)
-  sampler = sharding.shard_batched(lambda k, idx: sampling.sample_episodes(scene, cfg, k, idx), mesh,
-                                   n_replicated=1)
-  runners = {n: sharding.shard_batched(jax.vmap(functools.partial(
-      runner.run_episode, scene, qpjax.CONTROLLERS[split[n][0]], T=args.steps, plant=plant, tol_px=args.tol_px,
-      limits_model=models[n][0], servo_model=models[n][1])), mesh)
-      for n in needed}
-  timing = {n: dict(compile_s=0.0, run_s=0.0, episodes=0) for n in names}
-  timing["_sampler"] = dict(compile_s=0.0, run_s=0.0, episodes=0)
   manifest = (read_manifest(args.out) or {"format": 1, "chunks": {}}) if main_proc else None
-  commit = _provenance.describe(code)
-
-  def compile_one(fn, *a):
-    t = time.perf_counter()
-    c = fn.lower(*a).compile()
-    return c, time.perf_counter() - t
-
-  def indices(c):
-    return sharding.global_array(np.arange(c * args.chunk, c * args.chunk + B, dtype=np.int32), mesh)
-
-  def sample(c):
-    t = time.perf_counter()
-    eps, fac = compiled["_sampler"](key, indices(c))
-    jax.block_until_ready(eps)
-    timing["_sampler"]["run_s"] += time.perf_counter() - t
-    timing["_sampler"]["episodes"] += min(args.chunk, args.episodes - c * args.chunk)
-    return eps, sharding.gather(fac)
-
-  t_all = time.perf_counter()
-  compiled = {}
-  first = None
-  if pairs:  # phase 1: compile (the sampler, then every controller still needed, in parallel threads)
-    cbar = tqdm(total=1 + len(needed), unit="program", desc="compile", disable=not main_proc)
-    cbar.set_postfix_str("sampler")
-    c0 = pairs[0][0]
-    compiled["_sampler"], timing["_sampler"]["compile_s"] = compile_one(sampler, key, indices(c0))
-    cbar.update(1)
-    first = (c0, *sample(c0))
-    with concurrent.futures.ThreadPoolExecutor(max(1, args.compile_workers)) as pool:
-      futures = {pool.submit(compile_one, runners[n], first[1]): n for n in needed}
-      cbar.set_postfix_str(", ".join(needed))
-      for f in concurrent.futures.as_completed(futures):
-        n = futures[f]
-        compiled[n], timing[n]["compile_s"] = f.result()
-        cbar.update(1)
-        cbar.set_postfix_str(f"{n} done")
-    cbar.close()
-  timing["_compile_wall_s"] = time.perf_counter() - t_all
-
-  # phase 2: run
-  t_run = time.perf_counter()
-  total = sum(min(args.chunk, args.episodes - c * args.chunk) for c, _ in pairs)
-  bar = tqdm(total=total, unit="episode", desc="run", disable=not main_proc or not pairs)
+  commit = _provenance.describe(st.code)
+  bar = tqdm(total=sum(progs.valid(c) for c, _ in pairs), unit="episode", desc="run",
+             disable=not main_proc or not pairs)
   for c, ns in todo.items():
-    eps, fac_np = first[1:] if first is not None and first[0] == c else sample(c)
-    valid = min(args.chunk, args.episodes - c * args.chunk)
+    eps, fac_np = first[1:] if first is not None and first[0] == c else progs.sample(c)
+    valid = progs.valid(c)
     for n in ns:
-      bar.set_postfix_str(f"{n}, chunk {c + 1}/{n_chunks}")
-      t = time.perf_counter()
-      m, _ = compiled[n](eps)
-      jax.block_until_ready(m)
-      timing[n]["run_s"] += time.perf_counter() - t
-      timing[n]["episodes"] += valid
-      m = sharding.gather(m)
+      bar.set_postfix_str(f"{n}, chunk {c + 1}/{st.n_chunks}")
+      m = progs.run(n, c, eps)
       if main_proc:
         arrays = {f"m_{k}": np.asarray(v)[:valid] for k, v in m._asdict().items()}
         arrays.update({f"f_{k}": np.asarray(v)[:valid] for k, v in fac_np._asdict().items()})
@@ -631,12 +651,35 @@ def run(args: argparse.Namespace) -> dict:
         _atomic_write_bytes(chunk_path(args.out, n, c), data)
         manifest["chunks"][chunk_name(n, c)] = dict(
             sha256=hashlib.sha256(data).hexdigest(), bytes=len(data), first=c * args.chunk, episodes=valid,
-            source_sha256=code["source_sha256"], code=commit)
+            source_sha256=st.code["source_sha256"], code=commit)
         _atomic_write_text(os.path.join(args.out, MANIFEST), json.dumps(manifest, indent=0, sort_keys=True))
       bar.update(valid)
   bar.close()
-  complete = plan["remaining"] == 0
-  for n in names + ["_sampler"]:
+
+
+def run(args: SweepConfig) -> dict:
+  """Run (or resume) the sweep: `setup`, `plan`, compile (`Programs.compile`), `run_chunks`, then timing.json
+  and, when every chunk exists, the report (`write_report`); returns the timing dict. Process 0 writes chunks,
+  the manifest, timing.json and the report.
+
+  Raises:
+    QpjaxError: bad settings or sampling values, a stamp mismatch (`compare_stamps`).
+  """
+  import jax
+  st = setup(args)
+  todo = plan(args, st)
+  pairs = todo["pairs"]
+  needed = [n for n in st.names if any(n == m for _, m in pairs)]
+  progs = Programs(args, st, needed)
+  main_proc = jax.process_index() == 0
+  t_all = time.perf_counter()
+  first = progs.compile(pairs[0][0], progress=main_proc) if pairs else None  # stage 3: compile
+  timing = progs.timing
+  timing["_compile_wall_s"] = time.perf_counter() - t_all
+  t_run = time.perf_counter()
+  run_chunks(args, st, progs, pairs, first)
+  complete = todo["remaining"] == 0
+  for n in st.names + ["_sampler"]:
     tm = timing[n]
     tm["episodes_per_s"] = tm["episodes"] / tm["run_s"] if tm["run_s"] > 0 else None
   timing["_run_wall_s"] = time.perf_counter() - t_run
@@ -650,7 +693,7 @@ def run(args: argparse.Namespace) -> dict:
     if pairs or not os.path.exists(os.path.join(args.out, "timing.json")):
       _atomic_write_text(os.path.join(args.out, "timing.json"), json.dumps(timing, indent=1))
     if complete:
-      write_report(args.out, names, n_episodes=args.episodes)
+      write_report(args.out, st.names, n_episodes=args.episodes)
   return timing
 
 
@@ -987,7 +1030,7 @@ def write_report(out: str, controllers=None, n_episodes: int | None = None) -> d
     md += ["", f"Devices: {timing['_devices']}; total wall time of the last run {timing.get('_total_s', 0):.1f} s "
            "(episodes/s: run time only, compile excluded; see timing.json)."]
   md += ["", "Plots: " + ", ".join(f"[{p}]({p})" for p in plots), "",
-         "Violations count episodes above 1e-9. Limit hits: steps at/over a true position limit (kinematic "
+         f"Violations count episodes above {VIOL_TOL:g}. Limit hits: steps at/over a true position limit (kinematic "
          "plant: stopped there); crossings: how far past it the command would have gone (kinematic) or went "
          "(dynamic). Blocked: episodes with a blocking position limit on the way to the target (success is "
          "then often impossible). Track error: max over steps and joints of |realised - commanded velocity| "

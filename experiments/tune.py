@@ -245,7 +245,7 @@ def lean_dynamic_plant(robot, n_substeps: int, soft=0.0, remat: bool = False):
     def body(c, _):
       qpos, qvel, _, top, bottom, sat = c
       d = mjx.step(m, d_empty.replace(qpos=qpos, qvel=qvel, ctrl=u))
-      sat = sat | (jnp.abs(d.qfrc_actuator) >= tl * (1.0 - 1e-9))
+      sat = sat | plants.torque_saturated(d.qfrc_actuator, tl)
       return (d.qpos, d.qvel, d.qacc, jnp.maximum(top, d.qpos), jnp.minimum(bottom, d.qpos), sat), None
 
     q0, v0 = data.qpos, data.qvel
@@ -274,7 +274,7 @@ class TuneConfig:
   """Static configuration of the episodes' objective (sizes, plant, controller structure)."""
 
   T: int = 100              # control steps per episode
-  n_substeps: int = 5       # physics steps per period (h / n_substeps <= 0.002 s for the PA10 servos)
+  n_substeps: int = 5       # physics steps per period (h / n_substeps <= the MJCF timestep, 2 ms)
   tol_px: float = 1.0       # convergence tolerance [px]
   bound: str = "lag"        # "lag": the lag-aware bound (servo model); "paper": the paper's bound
   box: str = "est"          # "est": the tuned a_max box; "torque": the torque-feasible box (qp@torque)
