@@ -375,6 +375,18 @@ class Parsed:
       return f"{self.preset}: {name}"
     return self.flags[name]
 
+  def at_least(self, **lows) -> None:
+    """Check field >= low for each field=low (every item of a tuple; None passes).
+
+    Raises:
+      QpjaxError: `where(field) must be >= low, got value`.
+    """
+    for name, lo in lows.items():
+      v = getattr(self.settings, name)
+      for x in v if isinstance(v, tuple) else (v,):
+        if x is not None and x < lo:
+          raise QpjaxError(f"{self.where(name)} must be >= {lo}, got {v if isinstance(v, tuple) else x}")
+
   def given(self, name: str) -> bool:
     """Whether field `name` was set by a flag, the config file or the preset (not its default)."""
     return self.sources[name] != "default"

@@ -23,7 +23,7 @@ with ``--docs PATH`` also a copy of the table there (docs are updated on purpose
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import datetime
 import json
 import os
@@ -33,25 +33,49 @@ import time
 
 import numpy as np
 
+from experiments import _cli
+from qpjax.errors import QpjaxError
+
 KINDS = ("runner-qp-kinematic", "runner-qp-dynamic", "mjx-kinematics+jac", "mjx-step")
 
 
-def parse_args(argv=None) -> argparse.Namespace:
-  p = argparse.ArgumentParser(prog="python -m experiments.bench_envs", description=__doc__.split("\n\n")[0],
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--sizes", default="256,1024", help="comma-separated batch sizes B (default 256,1024; "
-                 "a GPU: 1024,4096,16384,65536)")
-  p.add_argument("--steps", type=int, default=20, help="control steps T per call (default 20)")
-  p.add_argument("--substeps", type=int, default=5, help="physics steps per control period (default 5)")
-  p.add_argument("--repeats", type=int, default=3, help="timed calls per measurement, best kept (default 3)")
-  p.add_argument("--robot", default="pa10", help="pa10, panda, ur5 or kinova (default pa10)")
-  p.add_argument("--kinds", default=",".join(KINDS), help=f"subset of {','.join(KINDS)}")
-  p.add_argument("--float32", action="store_true", help="single precision (default float64)")
-  p.add_argument("--out", default="results/bench_envs", help="output folder (default results/bench_envs)")
-  p.add_argument("--docs", default="", help="also copy the table here, e.g. docs/bench_envs.md (default: none)")
-  p.add_argument("--report-only", dest="report_only", action="store_true",
-                 help="rebuild bench.md (and --docs) from OUT/bench.json without measuring")
-  return p.parse_args(argv)
+PROG = "python -m experiments.bench_envs"
+_S = _cli.setting
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchEnvsConfig:
+  """The settings of the throughput benchmark (`python -m experiments.bench_envs --help`)."""
+
+  sizes: tuple[int, ...] = _S((256, 1024), "comma-separated batch sizes B (default 256,1024; a GPU: "
+                             "1024,4096,16384,65536)", sep=",", metavar="B1,B2")
+  steps: int = _S(20, "control steps T per call")
+  substeps: int = _S(5, "physics steps per control period")
+  repeats: int = _S(3, "timed calls per measurement, best kept")
+  robot: str = _S("pa10", "pa10, panda, ur5 or kinova")
+  kinds: str = _S(",".join(KINDS), f"comma-separated subset of {','.join(KINDS)} (default: all)", sep=",",
+                 choices=KINDS)
+  float32: bool = _S(False, "single precision (default float64)")
+  out: str = _S("results/bench_envs", "output folder")
+  docs: str = _S("", "also copy the table here, e.g. docs/bench_envs.md (default: none)")
+  report_only: bool = _S(False, "rebuild bench.md (and --docs) from OUT/bench.json without measuring", config=False)
+
+
+CLI = _cli.Program(BenchEnvsConfig, PROG, __doc__.split("\n\n")[0])
+REPORT_KEYS = ("robot", "steps", "substeps", "float32", "repeats")  # the settings the table names
+
+
+def parse_args(argv=None) -> BenchEnvsConfig:
+  """The resolved settings.
+
+  Raises:
+    SystemExit(2): a malformed flag. QpjaxError: a bad --config file, a size or count below 1, an unknown kind.
+  """
+  r = CLI.parse(argv)
+  r.at_least(sizes=1, steps=1, substeps=1, repeats=1)
+  if not r.settings.sizes:
+    raise QpjaxError(f"{r.where('sizes')}: no batch size given")
+  return r.settings
 
 
 def machine_info() -> dict:
@@ -76,7 +100,6 @@ def machine_info() -> dict:
 
 def build(kind: str, robot, scene, B: int, T: int, substeps: int):
   """(jitted fn, args, env steps per call, physics steps per call) for one measurement."""
-  import dataclasses
 
   import jax
   import jax.numpy as jnp
@@ -172,7 +195,7 @@ def table(rows, info, args) -> str:
   return "\n".join(lines)
 
 
-def main(argv=None) -> int:
+def _main(argv=None) -> int:
   args = parse_args(argv)
   import jax
   if not args.float32:
@@ -181,17 +204,16 @@ def main(argv=None) -> int:
 
   from envs import catalog
 
-  sizes = [int(x) for x in args.sizes.split(",") if x.strip()]
+  sizes = list(args.sizes)
   kinds = [k.strip() for k in args.kinds.split(",") if k.strip()]
-  for k in kinds:
-    if k not in KINDS:
-      raise SystemExit(f"unknown kind {k!r}; known: {KINDS}")
   if args.report_only:
-    with open(os.path.join(args.out, "bench.json")) as fh:
-      saved = json.load(fh)
-    for k, v in saved["args"].items():
-      if k not in ("out", "docs", "report_only"):
-        setattr(args, k, v)
+    path = os.path.join(args.out, "bench.json")
+    try:
+      with open(path) as fh:
+        saved = json.load(fh)
+    except (OSError, ValueError) as e:
+      raise QpjaxError(f"--report-only: cannot read {path} ({e})") from None
+    args = dataclasses.replace(args, **{k: v for k, v in saved["args"].items() if k in REPORT_KEYS})
     _write_report(saved["rows"], saved["machine"], args)
     return 0
   info = machine_info()
@@ -209,7 +231,7 @@ def main(argv=None) -> int:
       print(f"{k:22s} B={B:6d}: {row['env_steps_per_s']:.4g} env-steps/s (run {best:.3f} s, compile {comp:.1f} s)",
             file=sys.stderr, flush=True)
       with open(os.path.join(args.out, "bench.json"), "w") as fh:  # partial results survive an interruption
-        json.dump(dict(machine=info, args=vars(args), rows=rows), fh, indent=1)
+        json.dump(dict(machine=info, args=_cli.to_json(args), rows=rows), fh, indent=1)
   _write_report(rows, info, args)
   return 0
 
@@ -223,6 +245,11 @@ def _write_report(rows, info, args) -> None:
     with open(args.docs, "w") as fh:
       fh.write(md.replace("# Environment throughput", "# Environment throughput (experiments/bench_envs.py)", 1))
   print(md)
+
+
+def main(argv=None) -> int:
+  """The command line; bad input ends in one line `python -m experiments.bench_envs: error: ...`, status 2."""
+  return _cli.guarded(_main, PROG, argv)
 
 
 if __name__ == "__main__":

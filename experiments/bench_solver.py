@@ -78,12 +78,16 @@ def make_problems(rng: np.random.Generator, count: int, m: int, n: int = 7,
 # ---------------------------------------------------------------------------
 # The benchmark.
 
-import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import datetime  # noqa: E402
 import json  # noqa: E402
 import os  # noqa: E402
 import platform  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
+
+from experiments import _cli  # noqa: E402
+from qpjax.errors import QpjaxError  # noqa: E402
 
 
 def _device_name(jax):
@@ -238,26 +242,51 @@ def control_loop(episodes: int, steps: int, seed: int = 0) -> dict:
               converged=float(conv.mean()), wall_s=wall)
 
 
-def main(argv=None):
-  ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  ap.add_argument("--sizes", default="1024,16384", help="comma-separated batch sizes")
-  ap.add_argument("--dtypes", default="float64,float32")
-  ap.add_argument("--iters", type=int, default=None, help="iteration cap (default: DEFAULT_ITERS)")
-  ap.add_argument("--m", type=int, default=4, help="task rows of the throughput and latency problems")
-  ap.add_argument("--acc-per-m", type=int, default=300,
-                  help="accuracy problems per m = 2..6 (mixed families, finite boxes)")
-  ap.add_argument("--repeats", type=int, default=5, help="throughput: best of this many calls")
-  ap.add_argument("--latency-reps", type=int, default=3000, help="single calls per latency row")
-  ap.add_argument("--peers", default="auto", help="'auto' (the installed ones), 'none'")
-  ap.add_argument("--peer-max-batch", type=int, default=16384,
-                  help="largest batch timed for the jax peers (daqp loop: 2000 problems, rate)")
-  ap.add_argument("--stages", default="default",
-                  help="'default' (qpjax.solver.STAGES) or 'single' (no straggler compaction)")
-  ap.add_argument("--control-episodes", type=int, default=64, help="control-loop episodes (0: skip)")
-  ap.add_argument("--control-steps", type=int, default=150)
-  ap.add_argument("--out", default="results/bench_solver")
-  ap.add_argument("--seed", type=int, default=0)
-  args = ap.parse_args(argv)
+PROG = "python -m experiments.bench_solver"
+_S = _cli.setting
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchSolverConfig:
+  """The settings of the solver benchmark (`python -m experiments.bench_solver --help`)."""
+
+  sizes: tuple[int, ...] = _S((1024, 16384), "comma-separated batch sizes", sep=",", metavar="B1,B2")
+  dtypes: str = _S("float64,float32", "comma-separated dtypes of the throughput section", sep=",",
+                  choices=("float64", "float32"))
+  iters: int | None = _S(None, "iteration cap (default: qpjax.solver.DEFAULT_ITERS)")
+  m: int = _S(4, "task rows of the throughput and latency problems")
+  acc_per_m: int = _S(300, "accuracy problems per m = 2..6 (mixed families, finite boxes)")
+  repeats: int = _S(5, "throughput: best of this many calls")
+  latency_reps: int = _S(3000, "single calls per latency row (0: skip)")
+  peers: str = _S("auto", "'auto' (the installed ones), 'none'", choices=("auto", "none"))
+  peer_max_batch: int = _S(16384, "largest batch timed for the jax peers (daqp loop: 2000 problems, rate)")
+  stages: str = _S("default", "'default' (qpjax.solver.STAGES) or 'single' (no straggler compaction)",
+                  choices=("default", "single"))
+  control_episodes: int = _S(64, "control-loop episodes (0: skip)")
+  control_steps: int = _S(150, "control steps per control-loop episode")
+  out: str = _S("results/bench_solver", "output folder (table.md, results.json)")
+  seed: int = _S(0, "seed of the problems")
+
+
+CLI = _cli.Program(BenchSolverConfig, PROG, __doc__.split("\n")[0])
+
+
+def parse_args(argv=None) -> BenchSolverConfig:
+  """The resolved settings.
+
+  Raises:
+    SystemExit(2): a malformed flag. QpjaxError: a bad --config file, a size or count out of range.
+  """
+  r = CLI.parse(argv)
+  r.at_least(sizes=1, iters=1, m=1, acc_per_m=1, repeats=1, latency_reps=0, peer_max_batch=1, control_episodes=0,
+             control_steps=1)
+  if not r.settings.sizes:
+    raise QpjaxError(f"{r.where('sizes')}: no batch size given")
+  return r.settings
+
+
+def _main(argv=None) -> int:
+  args = parse_args(argv)
 
   import jax
   jax.config.update("jax_enable_x64", True)
@@ -270,7 +299,7 @@ def main(argv=None):
   if args.stages == "single":
     solver.STAGES = ((None, 1),)
   K = solver.DEFAULT_ITERS if args.iters is None else args.iters
-  sizes = [int(s) for s in args.sizes.split(",") if s]
+  sizes = list(args.sizes)
   dtypes = [d for d in args.dtypes.split(",") if d]
   n = 7
   rng = np.random.default_rng(args.seed)
@@ -383,7 +412,7 @@ def main(argv=None):
   meta = dict(device=_device_name(jax), backend=jax.default_backend(), jax=jax.__version__,
               date=datetime.datetime.now().isoformat(timespec="seconds"),
               load_avg=os.getloadavg() if hasattr(os, "getloadavg") else None, n=n, iters=K,
-              stages=[list(s) for s in solver.STAGES], argv=vars(args))
+              stages=[list(s) for s in solver.STAGES], argv=_cli.to_json(args))
   os.makedirs(args.out, exist_ok=True)
   with open(os.path.join(args.out, "results.json"), "w") as fh:
     json.dump(dict(meta=meta, **results), fh, indent=1)
@@ -427,7 +456,13 @@ def main(argv=None):
   with open(os.path.join(args.out, "table.md"), "w") as fh:
     fh.write("\n".join(md) + "\n")
   print("\n".join(md))
+  return 0
+
+
+def main(argv=None) -> int:
+  """The command line; bad input ends in one line `python -m experiments.bench_solver: error: ...`, status 2."""
+  return _cli.guarded(_main, PROG, argv)
 
 
 if __name__ == "__main__":
-  main()
+  sys.exit(main())

@@ -33,7 +33,6 @@ Metrics (joint ranges, hits, deviations) are taken up to and including the failu
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -49,6 +48,7 @@ import qpjax
 from envs import ibvs
 from envs.plants import kinematic_step
 from envs.robots import kinematics, load_pa10
+from experiments import _cli
 from experiments import paper_scenes as S
 from qpjax import servo
 from qpjax.limits import JointLimits
@@ -808,25 +808,31 @@ def print_table(results):
             f"{sm['worst_crossing_rad']:>9.2e}{sm['max_norm_qd_cmd']:>11.2f}")
 
 
-def main(argv=None) -> int:
-  ap = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                               formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-  ap.add_argument("--only", default=",".join(EXPERIMENTS),
-                  help="comma-separated experiments among 8.1,8.2,8.3,8.4 (default: all)")
-  ap.add_argument("--out", default="results/paper", help="output folder (default results/paper)")
-  ap.add_argument("--controllers", default=",".join(CONTROLLER_NAMES), help="comma-separated controllers")
-  ap.add_argument("--no-figures", action="store_true", help="skip the PNG figures and the filmstrips")
-  ap.add_argument("--no-filmstrips", action="store_true", help="skip the MuJoCo-rendered filmstrips")
-  ap.add_argument("--float32", action="store_true", help="run in float32 (default float64, as the documented run)")
-  args = ap.parse_args(argv)
+PROG = "python -m experiments.paper"
+_S = _cli.setting
+
+
+@dataclasses.dataclass(frozen=True)
+class PaperConfig:
+  """The settings of the paper run (`python -m experiments.paper --help`)."""
+
+  only: str = _S(",".join(EXPERIMENTS), "comma-separated experiments among 8.1,8.2,8.3,8.4 (default: all)", sep=",",
+                 choices=EXPERIMENTS)
+  out: str = _S("results/paper", "output folder")
+  controllers: str = _S(",".join(CONTROLLER_NAMES), "comma-separated controllers", sep=",",
+                        choices=tuple(qpjax.CONTROLLERS))
+  figures: bool = _S(True, "the PNG figures and the filmstrips (--no-figures: skip them)")
+  filmstrips: bool = _S(True, "the MuJoCo-rendered filmstrips (--no-filmstrips: skip them)")
+  float32: bool = _S(False, "run in float32 (default float64, as the documented run)")
+
+
+CLI = _cli.Program(PaperConfig, PROG, __doc__.split("\n")[0], epilog=__doc__)
+
+
+def _main(argv=None) -> int:
+  args = CLI.parse(argv).settings
   only = [x.strip() for x in args.only.split(",") if x.strip()]
-  for x in only:
-    if x not in EXPERIMENTS:
-      ap.error(f"unknown experiment {x!r}; choose among {EXPERIMENTS}")
   names = [x.strip() for x in args.controllers.split(",") if x.strip()]
-  for n in names:
-    if n not in qpjax.CONTROLLERS:
-      ap.error(f"unknown controller {n!r}; choose among {tuple(qpjax.CONTROLLERS)}")
   jax.config.update("jax_enable_x64", not args.float32)
   os.makedirs(args.out, exist_ok=True)
   t_start = time.time()
@@ -837,9 +843,9 @@ def main(argv=None) -> int:
   t_run = time.time() - t_start
   robot = load_pa10()
   figs = []
-  if not args.no_figures:
+  if args.figures:
     make_figures(args.out, results, traces, robot, jobs)
-    if not args.no_filmstrips:
+    if args.filmstrips:
       figs = make_filmstrips(args.out, traces, robot)
   total = time.time() - t_start
   results["_meta"] = dict(total_wall_s=round(total, 1), episodes_wall_s=round(t_run, 1), controllers=names,
@@ -856,6 +862,11 @@ def main(argv=None) -> int:
   print_table(results)
   print(f"total {total:.1f} s (episodes {t_run:.1f} s); outputs in {args.out}")
   return 0
+
+
+def main(argv=None) -> int:
+  """The command line; bad input ends in one line `python -m experiments.paper: error: ...` (SystemExit(2))."""
+  return _cli.guarded(_main, PROG, argv, raise_exit=True)
 
 
 if __name__ == "__main__":

@@ -21,7 +21,6 @@ The controllers always get the robot's data-sheet limits (`robot.limits`); only 
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -31,6 +30,7 @@ import time
 import numpy as np
 
 from envs import ibvs
+from experiments import _cli
 from qpjax.limits import JointLimits
 
 HUGE = 1e6  # "no limit" for velocities [rad/s] and accelerations [rad/s^2]
@@ -432,23 +432,36 @@ def rank(res, qual, T, q0=None, q_max4=None) -> list[tuple[int, str]]:
   return [(int(i), why(i)) for i in order]
 
 
+PROG = "python -m experiments.paper_scenes"
+_S = _cli.setting
+
+
+@dataclasses.dataclass(frozen=True)
+class PaperScenesConfig:
+  """The settings of the 8.1 scene search (`python -m experiments.paper_scenes --help`)."""
+
+  search: bool = _S(False, "run the 8.1 scene search")
+  samples: int = _S(10_000, "start/target pairs (default 10,000; GPU: 100,000+)")
+  chunk: int = _S(512, "episodes per batch (default 512; GPU: 8192+)")
+  seed: int = _S(0, "seed of the samples")
+  lam: float = _S(1.0, "IBVS gain [1/s] (default 1, as 8.1)")
+  steps: int = _S(800, "control steps (default 800, as 8.1)")
+  max_dev: float = _S(10.0, "straight-line tolerance of the avoidance runs [px]")
+  full: bool = _S(False, "run the four avoidance controllers on every sample")
+  budget_s: float | None = _S(None, "stop drawing samples after 0.75 x this wall time [s] (the summary reports how "
+                              "many ran)")
+  out: str = _S("results/paper_search", "output folder (search.json, search.npz)")
+
+
+CLI = _cli.Program(PaperScenesConfig, PROG, "The paper scenes; --search runs the 8.1 scene search.")
+
+
 def _main(argv=None) -> int:
-  ap = argparse.ArgumentParser(prog="python -m experiments.paper_scenes",
-                               description="The paper scenes; --search runs the 8.1 scene search.")
-  ap.add_argument("--search", action="store_true", help="run the 8.1 scene search")
-  ap.add_argument("--samples", type=int, default=10_000, help="start/target pairs (default 10,000; GPU: 100,000+)")
-  ap.add_argument("--chunk", type=int, default=512, help="episodes per batch (default 512; GPU: 8192+)")
-  ap.add_argument("--seed", type=int, default=0)
-  ap.add_argument("--lam", type=float, default=1.0, help="IBVS gain [1/s] (default 1, as 8.1)")
-  ap.add_argument("--steps", type=int, default=800, help="control steps (default 800, as 8.1)")
-  ap.add_argument("--max-dev", type=float, default=10.0, help="straight-line tolerance of the avoidance runs [px]")
-  ap.add_argument("--full", action="store_true", help="run the four avoidance controllers on every sample")
-  ap.add_argument("--budget-s", type=float, default=None,
-                  help="stop drawing samples after 0.75 x this wall time [s] (the summary reports how many ran)")
-  ap.add_argument("--out", default="results/paper_search", help="output folder (search.json, search.npz)")
-  args = ap.parse_args(argv)
+  r = CLI.parse(argv)
+  r.at_least(samples=1, chunk=1, steps=1)
+  args = r.settings
   if not args.search:
-    ap.print_help()
+    CLI.parser().print_help()
     return 0
   import jax
   jax.config.update("jax_enable_x64", True)
@@ -460,5 +473,10 @@ def _main(argv=None) -> int:
   return 0
 
 
+def main(argv=None) -> int:
+  """The command line; bad input ends in one line `python -m experiments.paper_scenes: error: ...`, status 2."""
+  return _cli.guarded(_main, PROG, argv)
+
+
 if __name__ == "__main__":
-  sys.exit(_main())
+  sys.exit(main())

@@ -21,7 +21,7 @@ camera's image. The module also draws the robot-motion filmstrips of `experiment
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -30,6 +30,10 @@ import time
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
+
+import qpjax  # noqa: E402
+from experiments import _cli  # noqa: E402
+from qpjax.errors import QpjaxError  # noqa: E402
 
 
 # ----------------------------------------------------------------------------------------------- filmstrips
@@ -148,32 +152,47 @@ def filmstrip(robot, qs, path: str, *, labels=None, cube_center=None, cars=None,
   return path
 
 
-def parse_args(argv=None) -> argparse.Namespace:
-  p = argparse.ArgumentParser(prog="python -m experiments.render_episode", description=__doc__.split("\n\n")[0],
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--robot", default="pa10", help="pa10, panda, ur5 or kinova (default pa10)")
-  p.add_argument("--controller", default="qp", help="a name in qpjax.CONTROLLERS (default qp)")
-  p.add_argument("--steps", type=int, default=100, help="control steps T (default 100)")
-  p.add_argument("--h", type=float, default=0.02, help="control period [s] (default 0.02)")
-  p.add_argument("--lam", type=float, default=3.0, help="IBVS gain [1/s] (default 3)")
-  p.add_argument("--scale", type=float, default=0.5,
-                 help="rendered size / scene size (640 x 480): 0.5 -> 320 x 240 (default), 1 -> 640 x 480")
-  p.add_argument("--plant", choices=("kinematic", "dynamic"), default="kinematic", help="plant (default kinematic)")
-  p.add_argument("--offset", type=float, default=1.0,
-                 help="size of the target move: start q0 = home + offset * (0.05, -0.035, 0.03, 0.06, -0.06, 0.05, 0.3)[:n], target: the home view")
-  p.add_argument("--fps", type=float, default=0.0, help="video frame rate (default 1 / h: real time)")
-  p.add_argument("--out", default="results/render/episode.mp4", help="video path (.mp4 or .gif)")
-  p.add_argument("--paper", choices=("8.3",), default=None,
-                 help="run a paper experiment's scene (8.3: singularity; sets q0, target, h, lam, steps, limits)")
-  p.add_argument("--view", choices=("eye", "both"), default="eye",
-                 help="eye: the eye camera's image (default); both: an external view of the robot beside it")
-  p.add_argument("--every", type=int, default=1, help="write every k-th frame to the video (default 1)")
-  args = p.parse_args(argv)
-  if args.every < 1:
-    p.error("--every must be >= 1")
-  if args.paper and args.robot != "pa10":
-    p.error("--paper needs --robot pa10")
-  return args
+PROG = "python -m experiments.render_episode"
+_S = _cli.setting
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderEpisodeConfig:
+  """The settings of a rendered episode (`python -m experiments.render_episode --help`)."""
+
+  robot: str = _S("pa10", "pa10, panda, ur5 or kinova")
+  controller: str = _S("qp", "a name in qpjax.CONTROLLERS", choices=tuple(qpjax.CONTROLLERS))
+  steps: int = _S(100, "control steps T")
+  h: float = _S(0.02, "control period [s]")
+  lam: float = _S(3.0, "IBVS gain [1/s]")
+  scale: float = _S(0.5, "rendered size / scene size (640 x 480): 0.5 -> 320 x 240 (default), 1 -> 640 x 480")
+  plant: str = _S("kinematic", "plant", choices=("kinematic", "dynamic"))
+  offset: float = _S(1.0, "size of the target move: start q0 = home + offset * (0.05, -0.035, 0.03, 0.06, -0.06, "
+                    "0.05, 0.3)[:n], target: the home view")
+  fps: float = _S(0.0, "video frame rate (default 1 / h: real time)")
+  out: str = _S("results/render/episode.mp4", "video path (.mp4 or .gif)")
+  paper: str | None = _S(None, "run a paper experiment's scene (8.3: singularity; sets q0, target, h, lam, steps "
+                        "unless given, limits)", choices=("8.3",))
+  view: str = _S("eye", "eye: the eye camera's image (default); both: an external view of the robot beside it",
+                choices=("eye", "both"))
+  every: int = _S(1, "write every k-th frame to the video")
+
+
+CLI = _cli.Program(RenderEpisodeConfig, PROG, __doc__.split("\n\n")[0])
+
+
+def parse_args(argv=None) -> _cli.Parsed:
+  """The resolved settings (`Parsed.settings`) and where each came from.
+
+  Raises:
+    SystemExit(2): a malformed flag. QpjaxError: a bad --config file, --every < 1, --paper without the PA10.
+  """
+  r = CLI.parse(argv)
+  if r.settings.every < 1:
+    raise QpjaxError(f"{r.where('every')} must be >= 1, got {r.settings.every}")
+  if r.settings.paper and r.settings.robot != "pa10":
+    raise QpjaxError(f"{r.where('paper')} needs --robot pa10, got {r.settings.robot!r}")
+  return r
 
 
 def _write_gif(path, frames, fps):
@@ -182,14 +201,14 @@ def _write_gif(path, frames, fps):
   ims[0].save(path, save_all=True, append_images=ims[1:], duration=int(1000 / fps), loop=0)
 
 
-def main(argv=None) -> int:
-  args = parse_args(argv)
+def _main(argv=None) -> int:
+  parsed = parse_args(argv)
+  args = parsed.settings
   import cv2
   import jax
   jax.config.update("jax_enable_x64", True)
   from tqdm import tqdm
 
-  import qpjax
   from envs import catalog, ibvs, plants, render
 
   robot = catalog.load_robot(args.robot)
@@ -200,20 +219,16 @@ def main(argv=None) -> int:
     q0 = np.asarray(case.q0, float)
     s0 = np.asarray(ibvs.target_features(scene, q0))
     s_star = np.concatenate([s0[2:], s0[:2]])  # swap the two corners (a 180 deg rotation)
-    args.h, args.lam = case.h, case.lam
-    if "--steps" not in (argv or sys.argv):
-      args.steps = case.T
+    args = dataclasses.replace(args, h=case.h, lam=case.lam, steps=args.steps if parsed.given("steps") else case.T)
   else:
     scene = catalog.make_scene(robot)
     home = catalog.home_q(robot)
     delta = np.array([0.05, -0.035, 0.03, 0.06, -0.06, 0.05, 0.3])[:robot.n] * args.offset
     q0 = home + delta
     s_star = np.asarray(ibvs.target_features(scene, home))  # servo back to the home view
-  if args.controller not in qpjax.CONTROLLERS:
-    raise SystemExit(f"unknown controller {args.controller!r}; known: {sorted(qpjax.CONTROLLERS)}")
   controller = qpjax.CONTROLLERS[args.controller]
   plant = plants.kinematic_plant("ramp") if args.plant == "kinematic" else plants.dynamic_plant(
-      robot, n_substeps=max(1, int(np.ceil(args.h / 0.002 - 1e-9))))
+      robot, n_substeps=plants.substeps_for(robot, args.h))
   cam = render.EyeCamera(scene, scale=args.scale)
   ext = None
   if args.view == "both":
@@ -258,7 +273,7 @@ def main(argv=None) -> int:
     H, W = frames[0].shape[:2]
     vw = cv2.VideoWriter(out, cv2.VideoWriter_fourcc(*"mp4v"), fps, (W, H))
     if not vw.isOpened():
-      raise SystemExit(f"cv2.VideoWriter could not open {out!r} (try a .gif path)")
+      raise QpjaxError(f"--out {out}: cv2.VideoWriter could not open it (try a .gif path)")
     for f in frames:
       vw.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
     vw.release()
@@ -278,6 +293,11 @@ def main(argv=None) -> int:
   print(f"{out}: {len(frames)} frames {frames[0].shape[1]}x{frames[0].shape[0]}, error {ep.err[0]:.1f} -> "
         f"{ep.err[-1]:.2f} px, max detection error {np.nanmax(ep.det_err):.2f} px, {wall:.1f} s")
   return 0
+
+
+def main(argv=None) -> int:
+  """The command line; bad input ends in one line `python -m experiments.render_episode: error: ...`, status 2."""
+  return _cli.guarded(_main, PROG, argv)
 
 
 if __name__ == "__main__":

@@ -92,7 +92,7 @@ _warn = functools.partial(_cli.warn, PROG)
 
 # ----------------------------------------------------------------------------------------------- arguments
 
-S = _cli.setting
+_S = _cli.setting
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,33 +101,33 @@ class SweepConfig:
   "sampling": {field: value}). Resolved by `parse_args`: ``sampling`` is then the whole override dict (the
   preset's base, the file's "sampling", --set), ``set`` is empty."""
 
-  episodes: int = S(512, "number of episodes")
-  steps: int = S(150, "control steps T per episode")
-  chunk: int = S(256, "episodes per chunk")
-  plant: str = S("kinematic", "kinematic (ramp) or dynamic (MJX)", choices=PLANTS)
-  preset: str = S("mixture", "sampling base that --set overrides: mixture (default: blocking limits, starts near "
+  episodes: int = _S(512, "number of episodes")
+  steps: int = _S(150, "control steps T per episode")
+  chunk: int = _S(256, "episodes per chunk")
+  plant: str = _S("kinematic", "kinematic (ramp) or dynamic (MJX)", choices=PLANTS)
+  preset: str = _S("mixture", "sampling base that --set overrides: mixture (default: blocking limits, starts near "
                   "limits, targets near the singularity, fast tasks; envs.sampling.MIXTURE) or plain "
                   "(envs.sampling.DEFAULTS)", choices=PRESETS)
-  substeps: int = S(0, "dynamic plant physics steps per period (0: the fewest of at most the MJCF timestep, "
+  substeps: int = _S(0, "dynamic plant physics steps per period (0: the fewest of at most the MJCF timestep, "
                     "envs.plants.substeps_for(robot, h_max))")
-  controllers: str = S("qp,inverse_jacobian,wln,gpm,iterative_gpm", "comma-separated names (a config file may "
+  controllers: str = _S("qp,inverse_jacobian,wln,gpm,iterative_gpm", "comma-separated names (a config file may "
                        "give a list)", sep=",")
-  out: str = S("results/sweep", "output folder")
-  seed: int = S(0, "PRNG seed of the episode stream")
-  tol_px: float = S(1.0, "success tolerance [px]")
-  float32: bool = S(False, "single precision (default: float64)")
-  cache_dir: str = S(os.path.expanduser("~/.cache/qpjax/xla"), "persistent compilation cache ('' = off)")
-  compile_workers: int = S(2, "parallel compiles")
-  max_chunks: int = S(0, "stop after writing this many chunk files (0 = all; for tests / time slicing)")
-  distributed: bool = S(False, "multi-process: envs.sharding.initialize_distributed() (docs/sweep_runs.md)")
-  coordinator: str | None = S(None, "with --distributed: coordinator HOST:PORT (default: JAX_COORDINATOR_ADDRESS "
+  out: str = _S("results/sweep", "output folder")
+  seed: int = _S(0, "PRNG seed of the episode stream")
+  tol_px: float = _S(1.0, "success tolerance [px]")
+  float32: bool = _S(False, "single precision (default: float64)")
+  cache_dir: str = _S(os.path.expanduser("~/.cache/qpjax/xla"), "persistent compilation cache ('' = off)")
+  compile_workers: int = _S(2, "parallel compiles")
+  max_chunks: int = _S(0, "stop after writing this many chunk files (0 = all; for tests / time slicing)")
+  distributed: bool = _S(False, "multi-process: envs.sharding.initialize_distributed() (docs/sweep_runs.md)")
+  coordinator: str | None = _S(None, "with --distributed: coordinator HOST:PORT (default: JAX_COORDINATOR_ADDRESS "
                               "or the cluster's)", config=False)
-  num_processes: int | None = S(None, "with --distributed: process count", config=False)
-  process_id: int | None = S(None, "with --distributed: this process's id", config=False)
-  set: tuple[str, ...] = S((), "envs.sampling.SamplingConfig overrides, e.g. accel_ratio_min=1 noise_max=0",
+  num_processes: int | None = _S(None, "with --distributed: process count", config=False)
+  process_id: int | None = _S(None, "with --distributed: this process's id", config=False)
+  set: tuple[str, ...] = _S((), "envs.sampling.SamplingConfig overrides, e.g. accel_ratio_min=1 noise_max=0",
                            nargs="*", metavar="FIELD=VALUE", config=False)
-  report_only: bool = S(False, "only rebuild the report from OUT/chunks", config=False)
-  sampling: dict = S(default_factory=dict, help="sampling overrides (config file only)", check=_cli.check_sampling)
+  report_only: bool = _S(False, "only rebuild the report from OUT/chunks", config=False)
+  sampling: dict = _S(default_factory=dict, help="sampling overrides (config file only)", check=_cli.check_sampling)
 
 
 CLI = _cli.Program(SweepConfig, PROG, __doc__.split("\n\n")[0],
@@ -192,11 +192,8 @@ def parse_args(argv=None) -> SweepConfig:
   if a.preset == "mixture":
     from envs import sampling as _sampling
     samp = {**_sampling.MIXTURE, **samp}
-  for k, lo in (("episodes", 1), ("steps", 1), ("chunk", 1), ("substeps", 0), ("compile_workers", 1),
-                ("max_chunks", 0), ("num_processes", 1), ("process_id", 0)):
-    v = getattr(a, k)
-    if v is not None and v < lo:
-      raise QpjaxError(f"{r.where(k)} must be >= {lo}, got {v}")
+  r.at_least(episodes=1, steps=1, chunk=1, substeps=0, compile_workers=1, max_chunks=0, num_processes=1,
+             process_id=0)
   if not (math.isfinite(a.tol_px) and a.tol_px > 0):
     raise QpjaxError(f"{r.where('tol_px')} must be > 0, got {a.tol_px}")
   if not a.out:
