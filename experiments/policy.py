@@ -61,7 +61,6 @@ held-out metrics per row, per-episode results, final and best parameters), table
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import json
@@ -75,6 +74,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import qpjax
+from experiments import _cli
+from qpjax.errors import QpjaxError
 
 ARMS = ("layer", "clip", "none")
 PLANTS = ("kinematic", "dynamic")
@@ -511,67 +512,82 @@ def device_name() -> str:
   return f"{d.platform}: {getattr(d, 'device_kind', d.platform)} x{jax.device_count()} ({os.cpu_count()} CPU cores)"
 
 
-def parse_args(argv=None):
-  d = PolicyConfig()
-  examples = __doc__[__doc__.index("    python -m experiments.policy --help"):__doc__.index("Outputs (--out")]
-  p = argparse.ArgumentParser(prog="python -m experiments.policy", description=__doc__.split("\n\n")[0],
-                              epilog="examples:\n" + examples, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--plant", choices=PLANTS, default=d.plant, help="plant (default %(default)s)")
-  p.add_argument("--gpu", action="store_true",
-                 help=f"GPU preset {GPU_PRESET} (explicit flags still win)")
-  p.add_argument("--batch", type=int, help=f"episodes per gradient step (default {d.batch})")
-  p.add_argument("--T", type=int, help=f"control steps per episode (default {d.T})")
-  p.add_argument("--iters", type=int, help=f"adam steps per arm (default {d.iters})")
-  p.add_argument("--lr", type=float, help=f"adam learning rate (default {d.lr})")
-  p.add_argument("--hidden", type=int, help=f"MLP width (default {d.hidden})")
-  p.add_argument("--depth", type=int, default=d.depth, help="hidden layers (default %(default)s)")
-  p.add_argument("--lam", type=float, default=d.lam, help="base IBVS gain [1/s] (default %(default)s)")
-  p.add_argument("--substeps", type=int, default=d.n_substeps,
-                 help="dynamic plant: physics steps per period (default %(default)s)")
-  p.add_argument("--servo", choices=SERVOS, default=d.servo,
-                 help="dynamic plant: the layer's lag-aware keywords from envs.dynamics.servo_lag_model, or none "
-                      "(default %(default)s)")
-  p.add_argument("--block-prob", type=float, default=d.block_prob,
-                 help="probability of a blocking limit (default %(default)s)")
-  p.add_argument("--target-std", type=float, default=d.target_std, help="target spread [rad] (default %(default)s)")
-  p.add_argument("--eval-episodes", type=int, help=f"held-out test episodes (default {d.eval_episodes})")
-  p.add_argument("--val-episodes", type=int, help=f"validation episodes (default {d.val_episodes})")
-  p.add_argument("--eval-every", type=int, help=f"validation every N steps, 0 = end only (default {d.eval_every})")
-  p.add_argument("--arms", default=",".join(ARMS),
-                 help="comma-separated subset of " + ",".join(ARMS) + " (default all)")
-  p.add_argument("--ref-gains", type=lambda x: [float(v) for v in x.split(",") if v], default=[2.0, 8.0],
-                 metavar="L1,L2",
-                 help="test rows without learning: classical IBVS at these gains through every arm (default 2,8)")
-  p.add_argument("--max-train-s", type=float, default=0.0,
-                 help="stop training (all arms at the same step) after this many seconds; 0 = no limit (default)")
-  p.add_argument("--no-remat", action="store_true", help="no jax.checkpoint (more memory)")
-  p.add_argument("--no-fast-compile", action="store_true", help="full XLA optimisation (slower compile)")
-  p.add_argument("--float64", action="store_true", help="double precision (default float32)")
-  p.add_argument("--seed", type=int, default=d.seed, help="episodes and initial parameters (default %(default)s)")
-  p.add_argument("--out", help="output folder (default results/policy/<plant>)")
-  p.add_argument("--fig", default="", help="also copy the learning-curve PNG here (e.g. docs/figures/policy_*.png)")
-  p.add_argument("--cache-dir", default=os.path.expanduser("~/.cache/qpjax/xla"),
-                 help="persistent compilation cache ('' = off; default %(default)s)")
-  p.add_argument("--replot", metavar="POLICY_JSON", default="",
-                 help="only rebuild table.md and the PNG (next to the JSON, and --fig) from a policy.json")
-  p.add_argument("--quiet", action="store_true")
-  a = p.parse_args(argv)
+PROG = "python -m experiments.policy"
+_S = _cli.setting
+_D = PolicyConfig()
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyCLIConfig:
+  """The settings of `python -m experiments.policy` (--help): the `PolicyConfig` fields it exposes (same names,
+  same defaults; `policy_config` makes the PolicyConfig) and the program's own (arms, rows, outputs)."""
+
+  plant: str = _S(_D.plant, "plant", choices=PLANTS)
+  gpu: bool = _S(False, f"GPU preset {GPU_PRESET} (a --config file and explicit flags still win)")
+  batch: int = _S(_D.batch, "episodes per gradient step")
+  T: int = _S(_D.T, "control steps per episode")
+  iters: int = _S(_D.iters, "adam steps per arm")
+  lr: float = _S(_D.lr, "adam learning rate")
+  hidden: int = _S(_D.hidden, "MLP width")
+  depth: int = _S(_D.depth, "hidden layers")
+  lam: float = _S(_D.lam, "base IBVS gain [1/s]")
+  n_substeps: int = _S(_D.n_substeps, "dynamic plant: physics steps per period", flag="--substeps")
+  servo: str = _S(_D.servo, "dynamic plant: the layer's lag-aware keywords from envs.dynamics.servo_lag_model, or "
+                  "none", choices=SERVOS)
+  block_prob: float = _S(_D.block_prob, "probability of a blocking limit")
+  target_std: float = _S(_D.target_std, "target spread [rad]")
+  eval_episodes: int = _S(_D.eval_episodes, "held-out test episodes")
+  val_episodes: int = _S(_D.val_episodes, "validation episodes")
+  eval_every: int = _S(_D.eval_every, "validation every N steps, 0 = end only")
+  arms: str = _S(",".join(ARMS), "comma-separated subset of " + ",".join(ARMS) + " (default all)", sep=",",
+                 choices=ARMS)
+  ref_gains: tuple[float, ...] = _S((2.0, 8.0), "test rows without learning: classical IBVS at these gains "
+                                    "through every arm", sep=",", metavar="L1,L2")
+  max_train_s: float = _S(0.0, "stop training (all arms at the same step) after this many seconds; 0 = no limit "
+                          "(default)")
+  remat: bool = _S(_D.remat, "jax.checkpoint on the controller call and the plant step (--no-remat: none, more "
+                   "memory)")
+  fast_compile: bool = _S(_D.fast_compile, "XLA fast-compile options (--no-fast-compile: full XLA optimisation, "
+                          "slower compile)")
+  float64: bool = _S(False, "double precision (default float32)")
+  seed: int = _S(_D.seed, "episodes and initial parameters")
+  out: str | None = _S(None, "output folder (default results/policy/<plant>)")
+  fig: str = _S("", "also copy the learning-curve PNG here (e.g. docs/figures/policy_*.png)")
+  cache_dir: str = _S(os.path.expanduser("~/.cache/qpjax/xla"), "persistent compilation cache ('' = off)")
+  replot: str = _S("", "only rebuild table.md and the PNG (next to the JSON, and --fig) from a policy.json",
+                   metavar="POLICY_JSON")
+  quiet: bool = _S(False, "no progress output")
+
+  def policy_config(self) -> PolicyConfig:
+    """The run's static `PolicyConfig`: these settings for its fields, its defaults for the others."""
+    names = {f.name for f in dataclasses.fields(PolicyConfig)}
+    return PolicyConfig(**{k: v for k, v in dataclasses.asdict(self).items() if k in names})
+
+
+_EXAMPLES = __doc__[__doc__.index("    python -m experiments.policy --help"):__doc__.index("Outputs (--out")]
+CLI = _cli.Program(PolicyCLIConfig, PROG, __doc__.split("\n\n")[0], epilog="examples:\n" + _EXAMPLES,
+                   preset_field="gpu", presets={True: GPU_PRESET})
+
+
+def _parse(argv=None):
+  r = CLI.parse(argv)
+  r.at_least(batch=1, T=1, iters=1, hidden=1, depth=1, eval_episodes=1, val_episodes=1)
+  a = r.settings
   arms = tuple(x for x in a.arms.split(",") if x)
-  if not arms or any(x not in ARMS for x in arms):
-    p.error(f"--arms must be a comma-separated subset of {','.join(ARMS)}, got {a.arms!r}")
-  kw = dict(GPU_PRESET) if a.gpu else {}
-  for name in ("batch", "T", "iters", "lr", "hidden", "eval_episodes", "val_episodes", "eval_every"):
-    if getattr(a, name) is not None:
-      kw[name] = getattr(a, name)
-  cfg = PolicyConfig(plant=a.plant, depth=a.depth, lam=a.lam, n_substeps=a.substeps, servo=a.servo,
-                     block_prob=a.block_prob, target_std=a.target_std, remat=not a.no_remat,
-                     fast_compile=not a.no_fast_compile, seed=a.seed, **kw)
-  for name in ("batch", "T", "iters", "hidden", "depth", "eval_episodes", "val_episodes"):
-    if getattr(cfg, name) < 1:
-      p.error(f"--{name} must be >= 1")
-  if not 0 <= cfg.block_prob <= 1:
-    p.error("--block-prob must be in [0, 1]")
-  return a, cfg, arms
+  if not arms:
+    raise QpjaxError(f"{r.where('arms')} must be a comma-separated subset of {','.join(ARMS)}, got {a.arms!r}")
+  if not 0 <= a.block_prob <= 1:
+    raise QpjaxError(f"{r.where('block_prob')} must be in [0, 1], got {a.block_prob}")
+  return a, a.policy_config(), arms
+
+
+def parse_args(argv=None):
+  """(settings `PolicyCLIConfig`, the run's `PolicyConfig`, arms): defaults < --gpu preset < --config < flags.
+
+  Raises:
+    SystemExit(2): bad input, after one line `python -m experiments.policy: error: ...` on stderr.
+  """
+  return _cli.guarded(_parse, PROG, argv, raise_exit=True)
 
 
 def _title(d: dict) -> str:
@@ -605,8 +621,8 @@ def replot(path: str, fig: str = "") -> str:
   return tab
 
 
-def main(argv=None):
-  a, cfg, arms = parse_args(argv)
+def _main(argv=None):
+  a, cfg, arms = _parse(argv)
   if a.replot:
     print(replot(a.replot, a.fig))
     return None
@@ -663,7 +679,7 @@ def main(argv=None):
                 backend=jax.default_backend(), device=dev, dtype="float64" if a.float64 else "float32",
                 load_average=list(os.getloadavg()), date=time.strftime("%Y-%m-%d %H:%M"))
   tolist = lambda p: jax.tree.map(lambda v: np.asarray(v).tolist(), p)
-  outd = dict(config=dataclasses.asdict(cfg), arms=list(arms), args=vars(a), timing=timing,
+  outd = dict(config=dataclasses.asdict(cfg), arms=list(arms), args=_cli.to_json(a), timing=timing,
               iterations_done=tr["iterations_done"], skipped_updates=tr["skipped_updates"],
               test_episodes=len(test) * cfg.batch, validation_episodes=len(val) * cfg.batch,
               heldout=results, history=tr["history"], validation_curve=tr["curve"],
@@ -684,6 +700,12 @@ def main(argv=None):
 def tqdm_or_list(xs, desc, quiet):
   from tqdm import tqdm
   return tqdm(xs, desc=desc, disable=quiet)
+
+
+def main(argv=None):
+  """The command line: the run's dict as written to policy.json (None for --replot); bad input ends in one line
+  `python -m experiments.policy: error: ...` and SystemExit(2)."""
+  return _cli.guarded(_main, PROG, argv, raise_exit=True)
 
 
 if __name__ == "__main__":
