@@ -56,7 +56,6 @@ table to results/tune/NAME/ and the figure to docs/figures/tune_NAME.png (tracke
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import json
@@ -69,6 +68,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import robots
+from experiments import _cli
+from qpjax.errors import QpjaxError
 
 N_JOINTS = len(robots.PA10_A_MAX)
 SHEET = np.asarray(robots.PA10_A_MAX, float)  # data-sheet acceleration estimates [rad/s^2]
@@ -576,7 +577,7 @@ def get_sampler(samp: dict, scene=None) -> Compiled:
   """`(key, index (B,)) -> Episode batch` of `envs.sampling` for the overrides ``samp``, cached per process."""
   from envs import sampling
   scene = default_scene() if scene is None else scene
-  key = (id(scene), tuple(sorted(samp.items())), jax.config.jax_enable_x64)
+  key = (id(scene), json.dumps(samp, sort_keys=True), jax.config.jax_enable_x64)  # q_home may be a list
   if key not in _SAMPLERS:
     scfg = sampling.make_config(**samp)
     sampling.check_config(scene, scfg)
@@ -777,98 +778,107 @@ PRESETS = {
 }
 
 
-def _parse_set(items):
-  out = {}
-  for it in items or []:
-    k, _, v = it.partition("=")
-    if not v:
-      raise argparse.ArgumentTypeError(f"--set expects field=value, got {it!r}")
-    out[k] = float(v)
-  return out
+PROG = "python -m experiments.tune"
+_S = _cli.setting
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneCLIConfig:
+  """The settings of `python -m experiments.tune` (--help). The sizes left at None come from --preset
+  (`PRESETS`); ``sampling`` is `SAMPLING` with the preset's, the config file's and (after `parse_args`) the
+  --set overrides merged in."""
+
+  preset: str = _S("cpu", "sizes (a --config file and the flags below override them)", choices=sorted(PRESETS))
+  batch: int | None = _S(None, "training episodes per step (fresh every step)")
+  T: int | None = _S(None, "control steps per episode")
+  substeps: int | None = _S(None, "physics steps per control period")
+  steps: int | None = _S(None, "adam steps per start")
+  test: int | None = _S(None, "held-out episodes (a multiple of --batch; another PRNG stream)")
+  starts: tuple[str, ...] | None = _S(None, "adam starts: a_max = A x sheet, decel = D x sheet, lag scale L",
+                                      metavar="A:D:L")
+  model: tuple[str, ...] = _S(("const",), "const: per-joint constants; affine: a_max and decel affine in "
+                              "(payload, q) (each start is run for each model)", choices=MODELS)
+  heads: str = _S(",".join(HEADS), "tuned estimates, comma separated, of " + ",".join(HEADS), sep=",",
+                  choices=HEADS)
+  mode: str = _S("auto", "gradient mode (auto: reverse; forward = jax.jacfwd over the tuned entries)",
+                 choices=("auto", "reverse", "forward"))
+  value_fn: str = _S("auto", "evaluations (searches, held-out) through the gradient function (one compile less) "
+                     "or a value function of their own (auto: grad on the CPU, own on GPU)",
+                     choices=("auto", "grad", "own"))
+  lr: float = _S(0.05, "adam learning rate (log-parameters)")
+  rho: float = _S(10.0, "augmented-Lagrangian penalty rho")
+  dual_lr: float = _S(1.0, "multiplier step: mu <- max(0, mu + dual_lr c)")
+  soft: float = _S(2e-4, "softplus scale of the training crossing [rad] (0: off)")
+  alpha: float = _S(1 / 128, "top fraction of the batch in c_worst")
+  search: int | None = _S(None, "random-search candidates and grid points, each on one batch of the adam runs' "
+                          "stream (default: the adam steps done over all runs, i.e. the same episode budget)")
+  rows: str | None = _S(None, "extra held-out baselines, comma separated: paper (conservative and data sheet with "
+                        "the paper's bound), torque (qp@torque+lag), torque-paper (qp@torque); '' for none "
+                        "(preset: cpu '', gpu paper,torque); each is one more compile", sep=",",
+                        choices=("paper", "torque", "torque-paper"))
+  set: tuple[str, ...] = _S((), "envs.sampling overrides", nargs="*", metavar="FIELD=VALUE", config=False)
+  sampling: dict = _S(default_factory=lambda: dict(SAMPLING), check=_cli.check_sampling,
+                      help="envs.sampling overrides (config files and presets; --set overrides them)")
+  seed: int = _S(0, "PRNG seed of the episodes, the initial search candidates and the grid order")
+  float32: bool = _S(False, "single precision (default float64)")
+  fast_compile: str = _S("auto", "XLA fast-compile options (auto: on for the CPU, off on GPU)",
+                         choices=("auto", "on", "off"))
+  remat: bool = _S(True, "jax.checkpoint around the period, controller and models (--no-remat: none, reverse "
+                   "mode stores every period)")
+  budget_s: float | None = _S(None, "wall-time budget [s] from the start (compile included) for training and "
+                              "searches; the held-out evaluation runs after it")
+  phase: str = _S("all", "all; train (calibration, adam runs, searches -> train.json in the output folder, then "
+                  "exit); heldout (the held-out rows of the train.json there; same training arguments)",
+                  choices=("all", "train", "heldout"))
+  bench: bool = _S(False, "only measure: compile time, memory, gradient step time (and --check-grad); bench.json")
+  bench_steps: int = _S(3, "with --bench: timed gradient steps")
+  bench_forward: bool = _S(False, "with --bench: also compile and time forward mode")
+  check_grad: bool = _S(False, "with --bench: reverse mode vs forward mode (jvp) vs central differences on the "
+                        "batch")
+  cache_dir: str = _S("results/.jax_cache", "JAX persistent compilation cache folder ('' for none): a second run "
+                      "skips the XLA compiles")
+  out: str = _S("results/tune_run", "output folder (JSON, table, npz, figure)")
+  docs: str | None = _S(None, "write to results/tune/NAME/ and docs/figures/tune_NAME.png (tracked files) instead",
+                        metavar="NAME")
+  quiet: bool = _S(False, "no progress output")
+
+
+CLI = _cli.Program(TuneCLIConfig, PROG, __doc__.split("\n\n")[0], preset_field="preset", presets=PRESETS)
 
 
 def build_parser():
-  p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-  p.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="sizes (flags below override)")
-  p.add_argument("--batch", type=int, help="training episodes per step (fresh every step)")
-  p.add_argument("--T", type=int, help="control steps per episode")
-  p.add_argument("--substeps", type=int, help="physics steps per control period")
-  p.add_argument("--steps", type=int, help="adam steps per start")
-  p.add_argument("--test", type=int, help="held-out episodes (a multiple of --batch; another PRNG stream)")
-  p.add_argument("--starts", nargs="+", metavar="A:D:L",
-                 help="adam starts: a_max = A x sheet, decel = D x sheet, lag scale L")
-  p.add_argument("--model", nargs="+", choices=MODELS, default=["const"],
-                 help="const: per-joint constants; affine: a_max and decel affine in (payload, q) (each start "
-                      "is run for each model)")
-  p.add_argument("--heads", default="a_max,decel,lag", help="tuned estimates, comma separated, of " + ",".join(HEADS))
-  p.add_argument("--mode", choices=("auto", "reverse", "forward"), default="auto",
-                 help="gradient mode (auto: reverse; forward = jax.jacfwd over the tuned entries)")
-  p.add_argument("--value-fn", choices=("auto", "grad", "own"), default="auto",
-                 help="evaluations (searches, held-out) through the gradient function (one compile less) or a "
-                      "value function of their own (auto: grad on the CPU, own on GPU)")
-  p.add_argument("--lr", type=float, default=0.05, help="adam learning rate (log-parameters)")
-  p.add_argument("--rho", type=float, default=10.0, help="augmented-Lagrangian penalty rho")
-  p.add_argument("--dual-lr", type=float, default=1.0, help="multiplier step: mu <- max(0, mu + dual_lr c)")
-  p.add_argument("--soft", type=float, default=2e-4, help="softplus scale of the training crossing [rad] (0: off)")
-  p.add_argument("--alpha", type=float, default=1 / 128, help="top fraction of the batch in c_worst")
-  p.add_argument("--search", type=int, default=None,
-                 help="random-search candidates and grid points, each on one batch of the adam runs' stream "
-                      "(default: the adam steps done over all runs, i.e. the same episode budget)")
-  p.add_argument("--rows", default=None,
-                 help="extra held-out baselines, comma separated: paper (conservative and data sheet with the "
-                      "paper's bound), torque (qp@torque+lag), torque-paper (qp@torque); '' for none (preset: cpu "
-                      "'', gpu paper,torque); each is one more compile")
-  p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="envs.sampling overrides")
-  p.add_argument("--seed", type=int, default=0)
-  p.add_argument("--float32", action="store_true", help="single precision (default float64)")
-  p.add_argument("--fast-compile", choices=("auto", "on", "off"), default="auto",
-                 help="XLA fast-compile options (auto: on for the CPU, off on GPU)")
-  p.add_argument("--no-remat", action="store_true", help="no jax.checkpoint (reverse mode stores every period)")
-  p.add_argument("--budget-s", type=float, default=None,
-                 help="wall-time budget [s] from the start (compile included) for training and searches; the "
-                      "held-out evaluation runs after it")
-  p.add_argument("--phase", choices=("all", "train", "heldout"), default="all",
-                 help="all; train (calibration, adam runs, searches -> train.json in the output folder, then "
-                      "exit); heldout (the held-out rows of the train.json there; same training arguments)")
-  p.add_argument("--bench", action="store_true",
-                 help="only measure: compile time, memory, gradient step time (and --check-grad); bench.json")
-  p.add_argument("--bench-steps", type=int, default=3)
-  p.add_argument("--bench-forward", action="store_true", help="with --bench: also compile and time forward mode")
-  p.add_argument("--check-grad", action="store_true",
-                 help="with --bench: reverse mode vs forward mode (jvp) vs central differences on the batch")
-  p.add_argument("--cache-dir", default="results/.jax_cache",
-                 help="JAX persistent compilation cache folder ('' for none): a second run skips the XLA compiles")
-  p.add_argument("--out", default="results/tune_run", help="output folder (JSON, table, npz, figure)")
-  p.add_argument("--docs", default=None, metavar="NAME",
-                 help="write to results/tune/NAME/ and docs/figures/tune_NAME.png (tracked files) instead")
-  p.add_argument("--quiet", action="store_true")
-  return p
+  """The argparse parser generated from `TuneCLIConfig` (`_cli.Program`)."""
+  return CLI.parser()
 
 
-def _resolve(a):
-  pre = PRESETS[a.preset]
-  for k in ("batch", "T", "substeps", "steps", "test", "starts", "rows"):
-    if getattr(a, k) is None:
-      setattr(a, k, pre[k])
-  samp = {**SAMPLING, **pre["sampling"], **_parse_set(a.set)}
-  if a.batch < 1 or a.test < a.batch or a.test % a.batch:
-    raise SystemExit(f"--test ({a.test}) must be a positive multiple of --batch ({a.batch})")
+def parse_args(argv=None):
+  """(settings, heads, mode, fast_compile, value_from_grad): the `TuneCLIConfig` resolved (defaults < --preset
+  < --config < flags; --set folded into ``sampling``) and the choices that depend on the backend.
+
+  Raises:
+    SystemExit(2): a malformed flag. QpjaxError: a bad --config file, --set item or value, naming it.
+  """
+  r = CLI.parse(argv)
+  a = r.settings
+  a = dataclasses.replace(a, set=(), sampling={**a.sampling, **_cli.parse_assignments(a.set, _cli.sampling_types())})
+  r.at_least(batch=1, T=1, substeps=1, steps=0, test=1, search=0, bench_steps=1)
+  if a.test % a.batch:
+    raise QpjaxError(f"{r.where('test')} ({a.test}) must be a positive multiple of --batch ({a.batch})")
+  if not 0 < a.alpha <= 1:
+    raise QpjaxError(f"{r.where('alpha')} must be in (0, 1], got {a.alpha}")
   heads = tuple(x for x in a.heads.split(",") if x)
-  LAYOUT.free(heads, "const")  # validates the names
-  unknown = {x for x in a.rows.split(",") if x} - {"paper", "torque", "torque-paper"}
-  if unknown:
-    raise SystemExit(f"--rows: unknown {sorted(unknown)}; known: paper, torque, torque-paper")
+  if not heads:
+    raise QpjaxError(f"{r.where('heads')}: no estimate given; choose among {list(HEADS)}")
   for s in a.starts:
     try:
       parse_start(s)
     except ValueError as e:
-      raise SystemExit(f"--starts: {e}") from None
+      raise QpjaxError(f"{r.where('starts')}: {e}") from None
   gpu = jax.default_backend() != "cpu"
   mode = "reverse" if a.mode == "auto" else a.mode
   fast = (not gpu) if a.fast_compile == "auto" else a.fast_compile == "on"
   vfg = (not gpu) if a.value_fn == "auto" else a.value_fn == "grad"
-  return samp, heads, mode, fast, vfg
+  return a, heads, mode, fast, vfg
 
 
 def _train(a, cfg, heads, models, fns, value_fn, batch_fn, sampler, k_calib, dual, cons, lo, hi, t_start, say):
@@ -943,9 +953,9 @@ def _save_training(path, a, samp, heads, models, ref, dual, runs, searches, timi
 
 
 def _load_training(path, a, samp, heads, models, dual):
-  """Reads train.json of an earlier `--phase train` with the same training arguments (else SystemExit)."""
+  """Reads train.json of an earlier `--phase train` with the same training arguments (else QpjaxError)."""
   if not os.path.exists(path):
-    raise SystemExit(f"--phase heldout: no {path} (run --phase train with the same --out/--docs first)")
+    raise QpjaxError(f"--phase heldout: no {path} (run --phase train with the same --out/--docs first)")
   with open(path) as f:
     js = json.load(f)
   now = dict(args={k: getattr(a, k) for k in _TRAIN_KEYS}, sampling=samp, heads=list(heads), models=models)
@@ -953,7 +963,7 @@ def _load_training(path, a, samp, heads, models, dual):
   diff = [k for k in now["args"] if js["args"].get(k) != now["args"][k]]
   diff += [k for k in ("sampling", "heads", "models") if js[k] != now[k]]
   if diff:
-    raise SystemExit(f"--phase heldout: {path} was trained with other {diff}: "
+    raise QpjaxError(f"--phase heldout: {path} was trained with other {diff}: "
                      + ", ".join(f"{k}={js['args'].get(k, js.get(k))!r}" for k in diff))
   ref = tuple(js["calibration"]["ref_rad"])
   dual = dual._replace(ref=jnp.asarray(ref, dual.ref.dtype),
@@ -994,8 +1004,9 @@ def check_gradients(grad_fn, jvp_fn, eps, theta, dual, free, n_dirs: int = 3, h:
   return out
 
 
-def main(argv=None):
-  a = build_parser().parse_args(argv)
+def _main(argv=None):
+  a, heads, mode, fast, vfg = parse_args(argv)
+  samp = a.sampling
   jax.config.update("jax_enable_x64", not a.float32)
   if a.cache_dir:
     os.makedirs(a.cache_dir, exist_ok=True)
@@ -1003,7 +1014,6 @@ def main(argv=None):
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
   t_start = time.time()
-  samp, heads, mode, fast, vfg = _resolve(a)
   say = (lambda *x: None) if a.quiet else (lambda *x: print(*x, flush=True))
   scene = default_scene()
   B = a.batch
@@ -1011,7 +1021,7 @@ def main(argv=None):
   root = jax.random.PRNGKey(a.seed)
   k_train, k_calib, k_test = (jax.random.fold_in(root, i) for i in range(3))  # disjoint streams
   batch_fn = lambda k: sampler(k_train, k * B + jnp.arange(B))
-  cfg = TuneConfig(T=a.T, n_substeps=a.substeps, alpha=a.alpha, remat=not a.no_remat, fast_compile=fast)
+  cfg = TuneConfig(T=a.T, n_substeps=a.substeps, alpha=a.alpha, remat=a.remat, fast_compile=fast)
   models = list(dict.fromkeys(a.model))
   frees = {m: LAYOUT.free(heads, m) for m in models}
   fns = {m: get_functions(cfg, mode, frees[m], value_from_grad=vfg, scene=scene) for m in models}
@@ -1099,7 +1109,7 @@ def main(argv=None):
   os.makedirs(out_dir, exist_ok=True)
   os.makedirs(os.path.dirname(fig), exist_ok=True)
   clean = lambda r: {k: v for k, v in r.items() if not k.startswith("_")}
-  js = dict(args=vars(a), sampling=samp, config=dataclasses.asdict(cfg), heads=heads, models=models,
+  js = dict(args=_cli.to_json(a), sampling=samp, config=dataclasses.asdict(cfg), heads=heads, models=models,
             calibration=dict(ref_rad=ref, f_ref=float(dual.f_ref)), timing=timing,
             runs={k: dict(model=r["model"], start=r["start"], theta0=np.asarray(r["theta0"]).tolist(),
                           theta=np.asarray(r["theta"]).tolist(), history=r["history"], mu_final=r["mu_final"])
@@ -1129,7 +1139,7 @@ def main(argv=None):
 def _bench(a, scene, cfg, fn: Functions, batch_fn, theta, dual, free, info, t_start, say, sampler):
   """--bench: compile the gradient (and the value), time gradient steps on fresh batches, optionally check
   the gradients; writes bench.json to --out."""
-  out = dict(info=info, args=vars(a), batch=a.batch, T=cfg.T, substeps=cfg.n_substeps)
+  out = dict(info=info, args=_cli.to_json(a), batch=a.batch, T=cfg.T, substeps=cfg.n_substeps)
   eps = batch_fn(0)
   jax.block_until_ready(eps)
   fns = [sampler, fn.grad, fn.value]
@@ -1169,6 +1179,12 @@ def _bench(a, scene, cfg, fn: Functions, batch_fn, theta, dual, free, info, t_st
     json.dump(out, f, indent=1)
   say(json.dumps({k: v for k, v in out.items() if k not in ("args",)}, indent=1))
   return out
+
+
+def main(argv=None):
+  """The command line: the run's dict as written to tune.json (bench.json with --bench; the training with --phase
+  train); bad input ends in one line `python -m experiments.tune: error: ...` and SystemExit(2)."""
+  return _cli.guarded(_main, PROG, argv, raise_exit=True)
 
 
 if __name__ == "__main__":
