@@ -65,6 +65,11 @@ CLI = _cli.Program(BenchEnvsConfig, PROG, __doc__.split("\n\n")[0])
 REPORT_KEYS = ("robot", "steps", "substeps", "float32", "repeats")  # the settings the table names
 
 
+def build_parser():
+  """The argparse parser generated from the settings dataclass (`_cli.Program`)."""
+  return CLI.parser()
+
+
 def parse_args(argv=None) -> BenchEnvsConfig:
   """The resolved settings.
 

@@ -271,6 +271,11 @@ class BenchSolverConfig:
 CLI = _cli.Program(BenchSolverConfig, PROG, __doc__.split("\n")[0])
 
 
+def build_parser():
+  """The argparse parser generated from the settings dataclass (`_cli.Program`)."""
+  return CLI.parser()
+
+
 def parse_args(argv=None) -> BenchSolverConfig:
   """The resolved settings.
 

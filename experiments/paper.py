@@ -829,6 +829,11 @@ class PaperConfig:
 CLI = _cli.Program(PaperConfig, PROG, __doc__.split("\n")[0], epilog=__doc__)
 
 
+def build_parser():
+  """The argparse parser generated from the settings dataclass (`_cli.Program`)."""
+  return CLI.parser()
+
+
 def _main(argv=None) -> int:
   args = CLI.parse(argv).settings
   only = [x.strip() for x in args.only.split(",") if x.strip()]

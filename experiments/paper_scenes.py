@@ -456,6 +456,11 @@ class PaperScenesConfig:
 CLI = _cli.Program(PaperScenesConfig, PROG, "The paper scenes; --search runs the 8.1 scene search.")
 
 
+def build_parser():
+  """The argparse parser generated from the settings dataclass (`_cli.Program`)."""
+  return CLI.parser()
+
+
 def _main(argv=None) -> int:
   r = CLI.parse(argv)
   r.at_least(samples=1, chunk=1, steps=1)

@@ -569,6 +569,11 @@ CLI = _cli.Program(PolicyCLIConfig, PROG, __doc__.split("\n\n")[0], epilog="exam
                    preset_field="gpu", presets={True: GPU_PRESET})
 
 
+def build_parser():
+  """The argparse parser generated from the settings dataclass (`_cli.Program`)."""
+  return CLI.parser()
+
+
 def _parse(argv=None):
   r = CLI.parse(argv)
   r.at_least(batch=1, T=1, iters=1, hidden=1, depth=1, eval_episodes=1, val_episodes=1)

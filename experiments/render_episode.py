@@ -181,6 +181,11 @@ class RenderEpisodeConfig:
 CLI = _cli.Program(RenderEpisodeConfig, PROG, __doc__.split("\n\n")[0])
 
 
+def build_parser():
+  """The argparse parser generated from the settings dataclass (`_cli.Program`)."""
+  return CLI.parser()
+
+
 def parse_args(argv=None) -> _cli.Parsed:
   """The resolved settings (`Parsed.settings`) and where each came from.
 

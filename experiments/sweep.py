@@ -137,6 +137,11 @@ CLI = _cli.Program(SweepConfig, PROG, __doc__.split("\n\n")[0],
 DEFAULTS = _cli.to_json(SweepConfig())  # the config-file keys and their defaults
 
 
+def build_parser():
+  """The argparse parser generated from the settings dataclass (`_cli.Program`)."""
+  return CLI.parser()
+
+
 def split_controller(name: str) -> tuple[str, str | None]:
   """'qp@torque+lag' -> ('qp', 'torque+lag'); 'wln' -> ('wln', None)."""
   ctrl, _, spec = name.partition("@")

@@ -847,7 +847,7 @@ CLI = _cli.Program(TuneCLIConfig, PROG, __doc__.split("\n\n")[0], preset_field="
 
 
 def build_parser():
-  """The argparse parser generated from `TuneCLIConfig` (`_cli.Program`)."""
+  """The argparse parser generated from the settings dataclass (`_cli.Program`)."""
   return CLI.parser()
 
 
