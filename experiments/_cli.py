@@ -24,7 +24,8 @@ Precedence, lowest first: the dataclass defaults < the named preset (where the p
 itself comes from the flag, else the config file, else its default) < the ``--config FILE.json`` object (keys:
 field names; unknown keys and wrong types are refused) < the flags given. `Program.parse(argv)` returns a
 `Parsed`: the instance, and where each value came from (`Parsed.where(name)`: ``--tol-px``,
-``--config c.json: tol_px`` or ``--preset gpu: batch``, for error messages). `to_json(settings)` is the
+``--config c.json: tol_px`` or ``--preset gpu: batch``, for error messages; `Parsed.at_least(field=low)`
+range-checks with those names). Programs check values further themselves. `to_json(settings)` is the
 config-file object of an instance (it reads back to the same instance).
 
 Every bad input ends in one line on stderr, `prog: error: <what>` naming the flag or field, and exit status 2:
