@@ -42,6 +42,8 @@ from qpjax.errors import QpjaxError
 DEFAULT_MARGIN = 16.0  # [px] inside the image border
 DEFAULT_GAIN = 5.0  # [1/s] damper gain: a feature approaches the margin at most at gain x its distance
 INTEGRATIONS = ("hold", "ramp", "both")  # the executed velocity the rows assume (module docstring)
+# Named rows models (the sweep's controller specs, e.g. "qp@fov"; QP controller only)
+ROWS_MODELS = {"fov": dict(margin=DEFAULT_MARGIN, gain=DEFAULT_GAIN, integration="both")}
 
 
 def _check_gain(gain: float) -> None:
@@ -101,3 +103,10 @@ def fov_model(margin: float = DEFAULT_MARGIN, gain: float = DEFAULT_GAIN, integr
     raise QpjaxError(f"field-of-view margin must be finite and >= 0 px, got {margin!r}")
   _check_options(gain, integration)
   return lambda scene, s, A, h, qd_prev: fov_rows(scene, s, A, h, qd_prev, margin, gain, integration)
+
+
+def make_rows_model(name: str):
+  """The named rows model of `ROWS_MODELS`."""
+  if name not in ROWS_MODELS:
+    raise QpjaxError(f"unknown rows model {name!r}; known: {sorted(ROWS_MODELS)}")
+  return fov_model(**ROWS_MODELS[name])

@@ -15,7 +15,8 @@ runs the QP controller with configuration-dependent acceleration limits (the tor
 state, `envs.dynamics.LIMITS_MODELS`: torque, torque80 / torque50 = 0.8 / 0.5 x the box, torque_cap = the box
 capped by the constant estimate) on the same episodes as "qp" with the constant estimates; "qp@lag" runs the
 lag-aware bound (`envs.dynamics.SERVO_MODELS`: lag = the servos' lag matrix, the measured velocity and a
-disturbance observer; lagdiag, lagonly = ablations; docs/lag_bounds.md); "qp@torque+lag" both.
+disturbance observer; lagdiag, lagonly = ablations; docs/lag_bounds.md); "qp@torque+lag" both; "qp@fov" adds the
+field-of-view rows of `envs.fov` (the features kept inside the image minus a margin; `qpjax.solve_lsq`).
 
 Chunked, resumable, checked (docs/sweep_runs.md): the episodes are processed in chunks of --chunk; each
 chunk's per-episode metrics are written atomically (temp file + os.replace) to
@@ -85,7 +86,7 @@ STAMP_KEYS = ("episodes", "steps", "chunk", "plant", "substeps", "seed", "tol_px
 # the files that define the episodes and the per-episode metrics (relative to the repository root): a resumed
 # run refuses chunks made when their SHA-256 differed. experiments/ (chunking, report) is not among them.
 EPISODE_SOURCES = ("envs/sampling.py", "envs/runner.py", "envs/plants.py", "envs/ibvs.py", "envs/robots.py",
-                   "envs/dynamics.py", "envs/assets/*.xml", "qpjax/*.py")
+                   "envs/dynamics.py", "envs/fov.py", "envs/assets/*.xml", "qpjax/*.py")
 MANIFEST = "manifest.json"
 _warn = functools.partial(_cli.warn, PROG)
 
@@ -156,9 +157,10 @@ def check_controllers(names) -> None:
     QpjaxError: naming --controllers and the bad name.
   """
   import qpjax
-  from envs import dynamics
+  from envs import dynamics, fov
   known = (f"known: {sorted(qpjax.CONTROLLERS)}, optionally '@' + models joined by '+': limits models "
-           f"{sorted(dynamics.LIMITS_MODELS)}, servo models {sorted(dynamics.SERVO_MODELS)} (QP only)")
+           f"{sorted(dynamics.LIMITS_MODELS)}, servo models {sorted(dynamics.SERVO_MODELS)} (QP only), rows "
+           f"models {sorted(fov.ROWS_MODELS)} (QP only)")
   if not names:
     raise QpjaxError(f"--controllers: no controller given; {known}")
   if len(set(names)) != len(names):
@@ -173,12 +175,25 @@ def check_controllers(names) -> None:
         kinds.append("limits")
       elif m in dynamics.SERVO_MODELS:
         kinds.append("servo")
+      elif m in fov.ROWS_MODELS:
+        kinds.append("rows")
       else:
-        raise QpjaxError(f"--controllers {n}: unknown limits model or servo model {m!r}; {known}")
+        raise QpjaxError(f"--controllers {n}: unknown limits, servo or rows model {m!r}; {known}")
     if len(set(kinds)) != len(kinds):
-      raise QpjaxError(f"--controllers {n}: at most one limits model and one servo model; {known}")
+      raise QpjaxError(f"--controllers {n}: at most one limits, one servo and one rows model; {known}")
     if "servo" in kinds and qpjax.CONTROLLERS[ctrl] is not qpjax.qp_control:
       raise QpjaxError(f"--controllers {n}: servo models (lag) need the QP controller")
+    if "rows" in kinds and qpjax.CONTROLLERS[ctrl] is not qpjax.qp_control:
+      raise QpjaxError(f"--controllers {n}: rows models (fov) need the QP controller")
+
+
+def _models(robot, spec):
+  """(limits_model, servo_model, rows_model) of a controller's model spec (after '@')."""
+  from envs import dynamics, fov
+  names = [x for x in (spec or "").split("+") if x]
+  rows = [x for x in names if x in fov.ROWS_MODELS]
+  lm, sm = dynamics.make_models(robot, "+".join(x for x in names if x not in fov.ROWS_MODELS))
+  return lm, sm, (fov.make_rows_model(rows[0]) if rows else None)
 
 
 def parse_args(argv=None) -> SweepConfig:
@@ -474,7 +489,7 @@ class Setup:
 
   names: list
   split: dict  # name -> (controller, model spec)
-  models: dict  # name -> (limits model, servo model) of envs.dynamics.make_models
+  models: dict  # name -> (limits model, servo model, rows model): envs.dynamics.make_models and envs.fov
   scene: Any
   sampling: Any  # envs.sampling.SamplingConfig
   substeps: int
@@ -508,7 +523,7 @@ def setup(args: SweepConfig) -> Setup:
   check_controllers(names)
   split = {c: split_controller(c) for c in names}
   scene = ibvs.make_ibvs_scene(_process_local(robots.load_pa10()))
-  models = {c: dynamics.make_models(scene.robot, spec) for c, (_, spec) in split.items()}
+  models = {c: _models(scene.robot, spec) for c, (_, spec) in split.items()}
   cfg = sampling.make_config(**args.sampling)
   sampling.check_config(scene, cfg)
   substeps = args.substeps or plants.substeps_for(scene.robot, cfg.h_max)
@@ -560,7 +575,8 @@ class Programs:
                                           self.mesh, n_replicated=1)
     self.runners = {n: sharding.shard_batched(jax.vmap(functools.partial(
         runner.run_episode, st.scene, qpjax.CONTROLLERS[st.split[n][0]], T=args.steps, plant=st.plant,
-        tol_px=args.tol_px, limits_model=st.models[n][0], servo_model=st.models[n][1])), self.mesh)
+        tol_px=args.tol_px, limits_model=st.models[n][0], servo_model=st.models[n][1],
+        rows_model=st.models[n][2])), self.mesh)
         for n in needed}
     self.timing = {n: dict(compile_s=0.0, run_s=0.0, episodes=0) for n in st.names + ["_sampler"]}
     self.compiled = {}

@@ -732,6 +732,8 @@ def _plot(path, runs: dict, rows: dict, ref: str, title: str):
   fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
   for name, run in runs.items():
     h = run["history"]
+    if not h:  # a run the --budget-s left no step (its rows still are in the held-out panel)
+      continue
     ks = [r["step"] for r in h]
     line, = ax[0].plot(ks, [r["f"] for r in h], "-", label=f"{name}: f")
     ax[0].plot(ks, [max(r["c_mean"], r["c_worst"]) for r in h], ":", color=line.get_color(),

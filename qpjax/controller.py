@@ -15,12 +15,16 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from qpjax.bounds import velocity_bounds
 from qpjax.errors import QpjaxError
 from qpjax.limits import JointLimits
 from qpjax.rows import solve_lsq
 from qpjax.solver import DEFAULT_EPS, DEFAULT_ITERS, solve_box_lsq
+
+
+ROWS_DAMPING = 1e-8  # the least damping of `qp_control` with rows G, g (see its docstring)
 
 
 class ControlInfo(NamedTuple):
@@ -97,7 +101,12 @@ def qp_control(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, weights=None
     G, g: optional linear inequality rows G qd <= g, (p, n) and (p,), besides the box (e.g.
       the field-of-view rows of `envs.fov`); solved with `qpjax.solve_lsq` (its elastic
       rule: the box always holds, rows that cannot are relaxed minimally; ``eps`` and
-      ``active0`` do not apply; ``iters`` caps each of its two phases).
+      ``active0`` do not apply; ``iters`` caps each of its two phases). With rows the
+      damping is at least `ROWS_DAMPING` (1e-8): `solve_lsq` returns some minimiser when
+      several exist (redundant task, m < n), not the least-norm one the box solver
+      returns, and a command that keeps the previous step's null-space motion drifts the
+      joints into their limits (measured in the default sweep: success 0.94 -> 0.10);
+      1e-8 selects the (nearly) least-norm minimiser and moves the objective by ~1e-8.
 
   Returns:
     (qd, info): qd (n,) inside the box and finite; info a `ControlInfo`.
@@ -127,7 +136,10 @@ def qp_control(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, weights=None
   else:
     if active0 is not None:
       raise QpjaxError("qp_control: active0 (a warm start of the box solver) does not apply with rows G, g")
-    qd, sinfo = solve_lsq(A, b, lo, hi, G, g, weights=weights, damping=damping, x0=x0, iters=iters)
+    if not isinstance(damping, jax.core.Tracer) and (not np.isfinite(damping) or damping < 0):
+      raise QpjaxError(f"qp_control: damping must be finite and >= 0, got {damping}")
+    qd, sinfo = solve_lsq(A, b, lo, hi, G, g, weights=weights, damping=jnp.maximum(damping, ROWS_DAMPING),
+                          x0=x0, iters=iters)
     exact, relaxed = _realised(A, b, weights, qd, sinfo.nonfinite), jnp.any(sinfo.relaxed)
   info = ControlInfo(lo=lo, hi=hi, lo_by=binfo.lo_by, hi_by=binfo.hi_by,
                      at_lower=sinfo.at_lower, at_upper=sinfo.at_upper,

@@ -107,7 +107,7 @@ def test_closed_loop_keeps_features_inside_the_margin(scene):
   cfg = sampling.make_config(margin_px=5.0, lam=8.0, target_std=0.3, accel_ratio_min=1.0, accel_ratio_max=1.0,
                              noise_max=0.0, latency_prob=0.0, focal_err=0.0, depth_err=0.0)
   eps, _ = sampling.make_sampler(scene, cfg)(jax.random.PRNGKey(0), jnp.arange(B))
-  ctl = lambda *a, **k: qpjax.qp_control(*a, damping=1e-4, **k)
+  ctl = qpjax.qp_control  # the defaults: damping 0 (box only), the rows floor ROWS_DAMPING (with rows)
   c = np.array([0.5 * scene.width - MARGIN, 0.5 * scene.height - MARGIN])
   beyond = {}
   for name, rows in (("box", None), ("fov", fov.fov_model(MARGIN))):
