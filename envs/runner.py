@@ -331,9 +331,9 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
     servo_model: optional `(plant_state, plant_params) -> dict` of extra controller keywords at each step
       (e.g. ``lag`` and ``qd_meas`` of `qpjax.qp_control`); default: none.
     rows_model: optional `(scene, s_used, A, h, qd_prev) -> (G, g)`, linear inequality rows G qd <= g on the
-      command built from the measured features, the task matrix and the previous command at each step (e.g. `envs.fov.fov_model`: keep
-      the features in the image), passed to the controller as ``G=``, ``g=`` (the controller must take them,
-      as `qpjax.qp_control` does); default: none.
+      command built at each step from the measured features, the task matrix and the previous command (e.g.
+      `envs.fov.fov_model`: keep the features in the image), passed to the controller as ``G=``, ``g=`` (the
+      controller must take them, as `qpjax.qp_control` does); default: none.
 
   Returns:
     (Metrics, Trace or None).
