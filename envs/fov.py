@@ -46,22 +46,21 @@ INTEGRATIONS = ("hold", "ramp", "both")  # the executed velocity the rows assume
 ROWS_MODELS = {"fov": dict(margin=DEFAULT_MARGIN, gain=DEFAULT_GAIN, integration="both")}
 
 
-def _check_gain(gain: float) -> None:
+def _check_options(margin: float, gain: float, integration: str) -> None:
+  """The options alone (`fov_model`): margin >= 0, gain > 0 (finite), a known integration."""
+  if not np.isfinite(margin) or margin < 0:
+    raise QpjaxError(f"field-of-view margin must be finite and >= 0 px, got {margin!r}")
   if not np.isfinite(gain) or gain <= 0:
     raise QpjaxError(f"field-of-view gain must be positive and finite [1/s], got {gain!r}")
-
-
-def _check_options(gain: float, integration: str) -> None:
-  _check_gain(gain)
   if integration not in INTEGRATIONS:
     raise QpjaxError(f"field-of-view integration must be one of {INTEGRATIONS}, got {integration!r}")
 
 
-def _check(scene: ibvs.IbvsScene, margin: float, gain: float, integration: str) -> None:
-  _check_options(gain, integration)
+def _check_scene(scene: ibvs.IbvsScene, margin: float) -> None:
+  """The options against a scene (`fov_rows`): the "image" interface, a margin below half the image."""
   if scene.interface != "image":
     raise QpjaxError(f"field-of-view rows need the scene's 'image' interface (A = ds/dq), got {scene.interface!r}")
-  if not np.isfinite(margin) or margin < 0 or margin >= 0.5 * min(scene.width, scene.height):
+  if margin >= 0.5 * min(scene.width, scene.height):
     raise QpjaxError(f"field-of-view margin must be in [0, {0.5 * min(scene.width, scene.height)}) px, got "
                      f"{margin!r}")
 
@@ -77,7 +76,8 @@ def fov_rows(scene: ibvs.IbvsScene, s: jax.Array, A: jax.Array, h, qd_prev=None,
       unknown integration, a missing qd_prev.
   """
   margin, gain = float(margin), float(gain)
-  _check(scene, margin, gain, integration)
+  _check_options(margin, gain, integration)
+  _check_scene(scene, margin)
   if qd_prev is None and integration != "hold":
     raise QpjaxError(f"field-of-view rows with integration {integration!r} need qd_prev")
   k = s.shape[-1] // 2
@@ -99,9 +99,7 @@ def fov_model(margin: float = DEFAULT_MARGIN, gain: float = DEFAULT_GAIN, integr
   """A `envs.runner.run_episode` ``rows_model``: `(scene, s_used, A, h, qd_prev) -> fov_rows(...)` with these
   options. Checked here and again against each scene's image size."""
   margin, gain = float(margin), float(gain)
-  if not np.isfinite(margin) or margin < 0:
-    raise QpjaxError(f"field-of-view margin must be finite and >= 0 px, got {margin!r}")
-  _check_options(gain, integration)
+  _check_options(margin, gain, integration)
   return lambda scene, s, A, h, qd_prev: fov_rows(scene, s, A, h, qd_prev, margin, gain, integration)
 
 

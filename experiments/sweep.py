@@ -150,8 +150,8 @@ def split_controller(name: str) -> tuple[str, str | None]:
 
 
 def check_controllers(names) -> None:
-  """Controller names: `qpjax.CONTROLLERS` keys, optionally '@' + at most one limits and one servo model
-  joined by '+' (servo models with the QP controller only).
+  """Controller names: `qpjax.CONTROLLERS` keys, optionally '@' + at most one limits, one servo and one rows
+  model joined by '+' (servo and rows models with the QP controller only).
 
   Raises:
     QpjaxError: naming --controllers and the bad name.
@@ -169,31 +169,37 @@ def check_controllers(names) -> None:
     ctrl, spec = split_controller(n)
     if ctrl not in qpjax.CONTROLLERS:
       raise QpjaxError(f"--controllers {n}: unknown controller {ctrl!r}; {known}")
-    kinds = []
-    for m in [x for x in (spec or "").split("+") if x]:
-      if m in dynamics.LIMITS_MODELS:
-        kinds.append("limits")
-      elif m in dynamics.SERVO_MODELS:
-        kinds.append("servo")
-      elif m in fov.ROWS_MODELS:
-        kinds.append("rows")
-      else:
-        raise QpjaxError(f"--controllers {n}: unknown limits, servo or rows model {m!r}; {known}")
-    if len(set(kinds)) != len(kinds):
-      raise QpjaxError(f"--controllers {n}: at most one limits, one servo and one rows model; {known}")
-    if "servo" in kinds and qpjax.CONTROLLERS[ctrl] is not qpjax.qp_control:
-      raise QpjaxError(f"--controllers {n}: servo models (lag) need the QP controller")
-    if "rows" in kinds and qpjax.CONTROLLERS[ctrl] is not qpjax.qp_control:
-      raise QpjaxError(f"--controllers {n}: rows models (fov) need the QP controller")
+    kinds = _model_kinds(spec, f"--controllers {n}", known)
+    for kind in ("servo", "rows"):
+      if kind in kinds and qpjax.CONTROLLERS[ctrl] is not qpjax.qp_control:
+        raise QpjaxError(f"--controllers {n}: {kind} models ({kinds[kind]}) need the QP controller")
+
+
+def _model_kinds(spec, where="model spec", known=""):
+  """{kind: name} of a controller's model spec (after '@'), kind in limits, servo, rows.
+
+  Raises:
+    QpjaxError: an unknown model name or two models of one kind (naming `where`).
+  """
+  from envs import dynamics, fov
+  kinds = {}
+  for m in [x for x in (spec or "").split("+") if x]:
+    kind = ("limits" if m in dynamics.LIMITS_MODELS else "servo" if m in dynamics.SERVO_MODELS
+            else "rows" if m in fov.ROWS_MODELS else None)
+    if kind is None:
+      raise QpjaxError(f"{where}: unknown limits, servo or rows model {m!r}; {known}")
+    if kind in kinds:
+      raise QpjaxError(f"{where}: at most one limits, one servo and one rows model; {known}")
+    kinds[kind] = m
+  return kinds
 
 
 def _models(robot, spec):
   """(limits_model, servo_model, rows_model) of a controller's model spec (after '@')."""
   from envs import dynamics, fov
-  names = [x for x in (spec or "").split("+") if x]
-  rows = [x for x in names if x in fov.ROWS_MODELS]
-  lm, sm = dynamics.make_models(robot, "+".join(x for x in names if x not in fov.ROWS_MODELS))
-  return lm, sm, (fov.make_rows_model(rows[0]) if rows else None)
+  kinds = _model_kinds(spec)
+  lm, sm = dynamics.make_models(robot, "+".join(kinds[k] for k in ("limits", "servo") if k in kinds))
+  return lm, sm, (fov.make_rows_model(kinds["rows"]) if "rows" in kinds else None)
 
 
 def parse_args(argv=None) -> SweepConfig:

@@ -20,6 +20,7 @@ import numpy as np
 from qpjax.bounds import velocity_bounds
 from qpjax.errors import QpjaxError
 from qpjax.limits import JointLimits
+from qpjax.numerics import fits_exactly
 from qpjax.rows import solve_lsq
 from qpjax.solver import DEFAULT_EPS, DEFAULT_ITERS, solve_box_lsq
 
@@ -150,9 +151,8 @@ def qp_control(limits: JointLimits, q, qd_prev, A, b, h, *, J=None, weights=None
 
 
 def _realised(A, b, weights, x, bad):
-  """||W(Ax - b)|| <= rtol ||W b|| (rtol 1e-4, float32 1e-3): `SolveInfo.exact`'s test."""
+  """||W(Ax - b)|| <= rtol ||W b|| (`numerics.fits_exactly`, the test of `SolveInfo.exact`)."""
   w = jnp.ones(A.shape[0], x.dtype) if weights is None else jnp.asarray(weights, x.dtype)
   r = w * (A.astype(x.dtype) @ x - jnp.asarray(b, x.dtype))
   wb = w * jnp.asarray(b, x.dtype)
-  rtol = 1e-4 if x.dtype == jnp.float64 else 1e-3
-  return (r @ r <= rtol * rtol * jnp.maximum(wb @ wb, jnp.finfo(x.dtype).tiny)) & ~bad
+  return fits_exactly(r @ r, wb @ wb) & ~bad

@@ -24,6 +24,14 @@ def all_finite(*xs) -> jax.Array:
   return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in xs]))
 
 
+def fits_exactly(rr: jax.Array, bb: jax.Array) -> jax.Array:
+  """The exact-solve test of `SolveInfo.exact` and `ControlInfo.exact`: ||r||^2 <= rtol^2 ||b||^2 for a
+  squared residual rr = ||W(Ax - b)||^2 and bb = ||W b||^2 (rtol = 1e-4 in float64, 1e-3 in float32; the
+  floor `tiny` makes b = 0 exact only for r = 0)."""
+  rtol = 1e-4 if rr.dtype == jnp.float64 else 1e-3
+  return rr <= (rtol * rtol) * jnp.maximum(bb, jnp.finfo(rr.dtype).tiny)
+
+
 def check_period(h) -> None:
   """Raise at construction if a concrete control period is not a positive finite number."""
   if isinstance(h, jax.core.Tracer):

@@ -85,6 +85,7 @@ import numpy as np
 
 from qpjax import _linalg as la
 from qpjax.errors import QpjaxError
+from qpjax.numerics import fits_exactly
 
 DEFAULT_EPS = 1e-12
 EPS_FLOOR = {"float64": 1e-12, "float32": 1e-5}
@@ -429,8 +430,7 @@ def _output(p: _Problem, lo, hi, s: _State, x0, bad) -> _Out:
   residual = la.vmax(jnp.abs(z - jnp.clip(z - g, p.lo, p.hi)) / p.d)
   rr = la.dot(r, r)
   objective = 0.5 * rr + 0.5 * p.delta * la.dot(x, x)
-  rtol = 1e-4 if p.A.dtype == jnp.float64 else 1e-3
-  exact = rr <= (rtol * rtol) * jnp.maximum(la.dot(p.b, p.b), jnp.finfo(p.A.dtype).tiny)
+  exact = fits_exactly(rr, la.dot(p.b, p.b))
   at_lo = w(la.bcast(bad, x), x <= lo, s.wl)
   at_hi = w(la.bcast(bad, x), (x >= hi) & ~at_lo, s.wu)
   return _Out(x, at_lo, at_hi, s.it, s.conv & ~bad, w(bad, jnp.inf, residual),
