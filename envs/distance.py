@@ -42,7 +42,7 @@ contype = conaffinity = 0 (and the MJCF disables contacts anyway): the simulator
 reverse-mode gradients through `mjx.step` stay valid; penetration is measured, not prevented.
 
     geom = distance_geometry(load_pa10_obstacles().mj_model)
-    rows_model = distance_model(geom, d_s=0.02, d_i=0.10, xi=0.5)
+    rows_model = distance_model(geom, d_s=0.02, d_i=0.30, xi=0.5)
     run_episode(scene, qpjax.qp_control, ep, T=T, rows_model=rows_model)   # the runner passes q
     run_episode(..., rows_model=runner.stack_rows(fov.fov_model(), rows_model))  # with the fov rows
 """
@@ -65,7 +65,7 @@ from qpjax.errors import QpjaxError
 TABLE = ((0.55, -0.50, 0.38), (0.45, 0.30, 0.02))  # a side table: x 0.10..1.00, y -0.80..-0.20, top z 0.40
 WALL = ((0.45, 0.30, 0.50), (0.55, 0.05, 0.50))  # a wall: x -0.10..1.00, face y = 0.25, z 0..1.00
 OBSTACLES = ("table", "wall")  # the default obstacle geoms of `distance_geometry`
-DEFAULT_D_S, DEFAULT_D_I, DEFAULT_XI = 0.02, 0.10, 0.5  # [m], [m], [m/s]
+DEFAULT_D_S, DEFAULT_D_I, DEFAULT_XI = 0.02, 0.30, 0.5  # [m], [m], [m/s] (docs/rows.md "Distance rows")
 INTEGRATIONS = ("hold", "ramp", "both")
 GOLDEN_ITERS = 40  # golden-section steps over t in [0, 1]: bracket 0.618^40 ~ 4e-9
 _INVPHI = (np.sqrt(5.0) - 1.0) / 2.0

@@ -1,0 +1,217 @@
+"""Collision-distance rows (`envs.distance`, issue #19 item 3) and the runner's rows hook with q.
+
+Distances and Jacobians are checked against MuJoCo C (`mujoco.mj_geomDistance` on the same geoms) and central
+differences; the rows against their velocity-damper form and in one `qpjax.qp_control` call; the closed loop
+(kinematic plant, exact acceleration estimates) on episodes that drive the arm towards the wall and the side
+table: the box-only QP penetrates the obstacles, the QP with the rows keeps every link outside them (up to the
+first-order prediction error).
+"""
+
+import concurrent.futures
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import qpjax
+from envs import distance, fov, ibvs, runner, sampling
+from qpjax.errors import QpjaxError
+
+B, T = 16, 100
+TOL = 0.005  # [m] penetration tolerated with the rows (first-order prediction error)
+FAST = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+@pytest.fixture(scope="module")
+def robot():
+  return distance.load_pa10_obstacles()
+
+
+@pytest.fixture(scope="module")
+def geom_all(robot):
+  """Every kind of pair: the floor plane, the table and wall boxes, and self pairs forearm (link5) vs link1,
+  link2 and wrist (link6) vs link1."""
+  m = robot.mj_model
+  g = lambda body: int(np.flatnonzero(m.geom_bodyid == mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body))[0])
+  return distance.distance_geometry(m, obstacles=("floor", "table", "wall"),
+                                    self_pairs=((g("link5"), g("link1")), (g("link5"), g("link2")),
+                                                (g("link6"), g("link1"))))
+
+
+def _configs(k, seed=0, std=0.6):
+  return np.asarray(ibvs.HOME_Q) + np.random.default_rng(seed).normal(0, std, (k, 7))
+
+
+def test_distances_match_mujoco_and_finite_differences(robot, geom_all):
+  """Capsule pairs: d equals mj_geomDistance to 1e-9 wherever the geoms are apart (MuJoCo's penetration depth
+  of a capsule in a box is a contact estimate, not the signed distance); the flange's cylinder, taken as its
+  enclosing capsule, gives a lower bound. D = dd/dq equals central differences to 1e-6."""
+  m = robot.mj_model
+  data = mujoco.MjData(m)
+  f = jax.jit(jax.vmap(lambda q: distance.distances(robot, geom_all, q)))
+  qs = _configs(24)
+  e = 1e-6
+  out = f(jnp.asarray(qs))
+  fd = [(f(jnp.asarray(qs + e * np.eye(7)[j])).d - f(jnp.asarray(qs - e * np.eye(7)[j])).d) / (2 * e)
+        for j in range(7)]
+  D_fd = np.stack([np.asarray(x) for x in fd], -1)
+  pairs = geom_all.pair_geoms()
+  cyl = np.array([m.geom_type[a] == mujoco.mjtGeom.mjGEOM_CYLINDER for a, _ in pairs])
+  checked = negative = 0
+  for i, q in enumerate(qs):
+    data.qpos[:] = q
+    mujoco.mj_forward(m, data)
+    ref = np.array([mujoco.mj_geomDistance(m, data, a, b, 10.0, None) for a, b in pairs])
+    d = np.asarray(out.d[i])
+    apart = d > 1e-3
+    np.testing.assert_allclose(d[apart & ~cyl], ref[apart & ~cyl], atol=1e-9)
+    assert np.all(d[cyl] <= ref[cyl] + 1e-9)
+    np.testing.assert_allclose(np.asarray(out.D[i])[apart], D_fd[i][apart], atol=1e-6)
+    checked += int(np.sum(apart & ~cyl))
+    negative += int(np.sum(d < 0))
+  assert checked > 300 and negative > 0  # the draws cover many pairs, some in penetration
+  # the normal is a unit vector; the closest point lies on the link's surface side: p - r n is where it touches
+  np.testing.assert_allclose(np.linalg.norm(np.asarray(out.normal), axis=-1), 1.0, atol=1e-12)
+
+
+def test_rows_are_the_velocity_damper(robot):
+  """G qd <= g row by row is -D qd_exec <= xi_h (d - d_s) / (d_i - d_s) for the pairs closer than d_i (hold,
+  then ramp), and +inf for the others."""
+  geom = distance.distance_geometry(robot.mj_model)
+  q = jnp.asarray(_configs(1, seed=3, std=0.4)[0])
+  dist = distance.distances(robot, geom, q)
+  d, D = np.asarray(dist.d), np.asarray(dist.D)
+  d_s, d_i, xi, h = 0.02, 0.5, 0.7, 0.01
+  qd_prev = np.random.default_rng(1).uniform(-0.3, 0.3, 7)
+  G, g = distance.distance_rows(dist, h, qd_prev, d_s=d_s, d_i=d_i, xi=xi)
+  p = geom.n_pairs
+  assert G.shape == (2 * p, 7) and g.shape == (2 * p,)
+  near = d < d_i
+  assert 0 < near.sum() < p  # some rows on, some off
+  rate = xi * (d - d_s) / (d_i - d_s)
+  for qd in np.random.default_rng(2).normal(0, 0.5, (10, 7)):
+    val = np.asarray(G @ qd - g)
+    np.testing.assert_allclose(val[:p][near], (-D @ qd - rate)[near], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(val[p:][near], (-D @ (qd + qd_prev) / 2 - rate)[near] * 2, rtol=1e-12, atol=1e-12)
+  assert np.all(np.isinf(np.asarray(g)[:p][~near])) and np.all(np.isinf(np.asarray(g)[p:][~near]))
+  Gh, gh = distance.distance_rows(dist, h, d_s=d_s, d_i=d_i, xi=xi, integration="hold")
+  np.testing.assert_array_equal(np.asarray(Gh), np.asarray(G[:p]))
+  # the gain is capped per period: at most the distance to d_s in one period
+  _, g_big = distance.distance_rows(dist, h, d_s=d_s, d_i=d_i, xi=1e6, integration="hold")
+  np.testing.assert_allclose(np.asarray(g_big)[near], ((d - d_s) / h)[near], rtol=1e-12)
+
+
+def test_rows_hold_a_binding_constraint(robot):
+  """One qp_control call: a task that moves a link at 1 m/s towards the wall; box only it does, with the rows
+  its approach speed is the damper's (the row binds), inside the box."""
+  geom = distance.distance_geometry(robot.mj_model, obstacles=("wall",))
+  q = jnp.asarray(ibvs.HOME_Q).at[0].set(0.2)  # S1 turned towards the wall (+y)
+  dist = distance.distances(robot, geom, q)
+  k = int(jnp.argmin(dist.d))
+  assert 0.02 < float(dist.d[k]) < 0.3
+  lim = qpjax.JointLimits(q_min=-3.0 * jnp.ones(7), q_max=3.0 * jnp.ones(7), v_max=2.0 * jnp.ones(7),
+                          a_max=1e3 * jnp.ones(7))
+  A, b = dist.D[k:k + 1], jnp.asarray([-1.0])  # d_dot = -1 m/s
+  h = 0.01
+  qd0, _ = qpjax.qp_control(lim, q, jnp.zeros(7), A, b, h)
+  G, g = distance.distance_rows(dist, h, d_s=0.02, d_i=0.3, xi=0.5, integration="hold")
+  qd1, i1 = qpjax.qp_control(lim, q, jnp.zeros(7), A, b, h, G=G, g=g)
+  allowed = 0.5 * (float(dist.d[k]) - 0.02) / 0.28
+  assert float(A[0] @ qd0) < -0.99  # box only: the task as asked
+  assert float(A[0] @ qd1) == pytest.approx(-allowed, abs=1e-7)  # the row binds
+  assert np.all(np.asarray(G @ qd1 - g) <= 1e-9) and not bool(i1.relaxed)
+  assert np.all(np.asarray(qd1) >= np.asarray(i1.lo) - 1e-12) and np.all(np.asarray(qd1) <= np.asarray(i1.hi) + 1e-12)
+
+
+def test_hook_takes_q_and_stacks(robot):
+  """The runner passes q to rows models that take it; `stack_rows` concatenates the fov and distance rows."""
+  scene = ibvs.make_ibvs_scene(robot)
+  geom = distance.distance_geometry(robot.mj_model)
+  dm, fm = distance.distance_model(geom), fov.fov_model()
+  assert runner.rows_take_q(dm) and not runner.rows_take_q(fm)
+  q = jnp.asarray(ibvs.HOME_Q)
+  obs = ibvs.observe(scene, q)
+  A, _ = ibvs.task(scene, obs, obs.s)
+  qd_prev = jnp.full(7, 0.1)
+  G, g = runner.call_rows(runner.stack_rows(fm, dm), scene, obs.s, A, 0.01, qd_prev, q)
+  Gf, gf = fm(scene, obs.s, A, 0.01, qd_prev)
+  Gd, gd = dm(scene, obs.s, A, 0.01, qd_prev, q=q)
+  np.testing.assert_array_equal(np.asarray(G), np.concatenate([Gf, Gd]))
+  np.testing.assert_array_equal(np.asarray(g), np.concatenate([gf, gd]))
+  assert G.shape == (4 * scene.m + 2 * geom.n_pairs, 7)
+
+
+def test_errors(robot):
+  m = robot.mj_model
+  geom = distance.distance_geometry(m)
+  dist = distance.distances(robot, geom, jnp.asarray(ibvs.HOME_Q))
+  for kw, match in ((dict(d_s=-0.01), "d_s"), (dict(d_s=0.1, d_i=0.1), "d_i"), (dict(d_i=0.01), "d_i"),
+                    (dict(xi=0.0), "xi"), (dict(xi=np.inf), "xi"), (dict(integration="euler"), "integration")):
+    with pytest.raises(QpjaxError, match=match):
+      distance.distance_model(geom, **kw)
+    with pytest.raises(QpjaxError, match=match):
+      distance.distance_rows(dist, 0.01, jnp.zeros(7), **kw)
+  with pytest.raises(QpjaxError, match="qd_prev"):
+    distance.distance_rows(dist, 0.01)
+  with pytest.raises(QpjaxError, match="no geom"):
+    distance.distance_geometry(m, obstacles=("nope",))
+  with pytest.raises(QpjaxError, match="world geom"):
+    distance.distance_geometry(m, obstacles=(int(geom.link_geom[0]),))
+  with pytest.raises(QpjaxError, match="capsule, sphere or cylinder"):
+    distance.distance_geometry(m, links=("wall",))
+  with pytest.raises(QpjaxError, match="no pairs"):
+    distance.distance_model(distance.distance_geometry(m, obstacles=()))
+  with pytest.raises(QpjaxError, match="half sizes"):
+    distance.obstacle_spec(wall=((0, 0, 0), (1, 0, 1)))
+  with pytest.raises(QpjaxError, match="rows models"):
+    runner.stack_rows()
+
+
+@pytest.fixture(scope="module")
+def closed_loop(robot):
+  """Box-only and distance-rows runs of the same B episodes: one program each, compiled at once in two
+  threads at XLA optimisation level 0 (compile time dominates here)."""
+  scene = ibvs.make_ibvs_scene(robot)
+  geom = distance.distance_geometry(robot.mj_model)
+  import time; t0 = time.time()
+  cfg = sampling.make_config(**CLOSED_LOOP_SAMPLING)
+  eps, _ = sampling.make_sampler(scene, cfg)(jax.random.PRNGKey(0), jnp.arange(B))
+  print("sampler", time.time() - t0); t0 = time.time()
+  jobs = {}
+  for name, rows in (("box", None), ("dist", distance.distance_model(geom))):
+    fn = jax.vmap(lambda e, rows=rows: runner.run_episode(scene, qpjax.qp_control, e, T=T, stride=1, rows_model=rows))
+    jobs[name] = jax.jit(fn).lower(eps)
+  print("lower", time.time() - t0); t0 = time.time()
+  with concurrent.futures.ThreadPoolExecutor(2) as pool:
+    futs = {k: pool.submit(lambda low: low.compile(compiler_options=FAST), low) for k, low in jobs.items()}
+    exe = {k: f.result() for k, f in futs.items()}
+  print("compile", time.time() - t0); t0 = time.time()
+  dist = jax.jit(jax.vmap(jax.vmap(lambda q: distance.distances(robot, geom, q).d)))
+  out = {}
+  for name, x in exe.items():
+    m, tr = x(eps)
+    out[name] = (m, np.asarray(dist(tr.q)).min(-1))  # (B, T) the closest pair at every period
+  print("run", time.time() - t0)
+  return out
+
+
+# Fast tasks (lam = 10 / s) to targets around the stretched pose (the arm reaches out over the side table and
+# towards the wall), exact acceleration estimates (the plant executes the command), no noise, latency or model
+# errors: the only model error of the rows is the first-order prediction. Probe (64 episodes, box only): 24
+# penetrate by more than 5 mm, 4 of the first 16.
+CLOSED_LOOP_SAMPLING = dict(stretch_prob=1.0, lam=10.0, accel_ratio_min=1.0, accel_ratio_max=1.0, noise_max=0.0,
+                            latency_prob=0.0, focal_err=0.0, depth_err=0.0)
+
+
+def test_closed_loop_keeps_links_off_the_obstacles(closed_loop):
+  """Box only: several episodes that start clear of the obstacles (by 2 d_s) penetrate them; with the rows no link gets
+  further into an obstacle than TOL in any period."""
+  d_box, d_rows = closed_loop["box"][1], closed_loop["dist"][1]
+  clear = d_box[:, 0] > 2 * distance.DEFAULT_D_S  # starts at least 4 cm clear
+  assert clear.sum() >= B - 4
+  assert int((clear & (d_box.min(1) < -TOL)).sum()) >= 3, d_box.min(1)  # the check discriminates
+  assert float(d_rows[clear].min()) >= -TOL, d_rows.min(1)
+  for m, _ in closed_loop.values():
+    assert int(np.sum(np.asarray(m.nonfinite))) == 0
