@@ -277,9 +277,46 @@ def _point_jac(xaxis, xanchor, mask, p):
   return jnp.swapaxes(jl * mask[:, :, None], 1, 2)
 
 
+def _plane_pairs(geom: Geometry, pa, pb, r, jac, dt):
+  """Capsule vs plane in closed form: the nearer segment end."""
+  i, n, c = geom.plane_link, jnp.asarray(geom.plane_n, dt), jnp.asarray(geom.plane_c, dt)
+  ha, hb = jnp.sum(n * pa[i], -1) - c, jnp.sum(n * pb[i], -1) - c
+  p = jnp.where((ha <= hb)[:, None], pa[i], pb[i])
+  return jnp.minimum(ha, hb) - r[i], jnp.einsum("ki,kij->kj", n, jac(i, p)), p, n
+
+
+def _box_pairs(geom: Geometry, pa, pb, r, jac, dt):
+  """Capsule vs box: the box's signed distance minimised along the segment (golden section)."""
+  i = geom.box_link
+  c, R, e = (jnp.asarray(x, dt) for x in (geom.box_c, geom.box_R, geom.box_e))
+  seg = lambda t: pa[i] + t[:, None] * (pb[i] - pa[i])
+  p = seg(_golden_min(lambda t: _box_sdf(seg(t), c, R, e)[0], (len(i),), dt))
+  sdf, n = _box_sdf(p, c, R, e)
+  return sdf - r[i], jnp.einsum("ki,kij->kj", n, jac(i, p)), p, n
+
+
+def _self_pairs(geom: Geometry, pa, pb, r, jac, dt):
+  """Capsule vs capsule: the distance to the second segment minimised along the first (golden section)."""
+  a, b = geom.self_a, geom.self_b
+  seg = lambda t: pa[a] + t[:, None] * (pb[a] - pa[a])
+  gap = lambda x: x - _segment_point(x, pa[b], pb[b])
+  p = seg(_golden_min(lambda t: jnp.linalg.norm(gap(seg(t)), axis=-1), (len(a),), dt))
+  v = gap(p)
+  nv = jnp.sqrt(jnp.sum(v * v, -1))
+  n = v / jnp.maximum(nv, 1e-300)[:, None]
+  D = jnp.einsum("ki,kij->kj", n, jac(a, p) - jac(b, p - v))
+  return nv - r[a] - r[b], D, p, n
+
+
 def distances(robot: robots.Robot, geom: Geometry, q: jax.Array) -> Distances:
   """Signed distances and their Jacobians of every pair of `geom` at q (n,) (jittable, vmappable; module
-  docstring)."""
+  docstring). Order: plane pairs, box pairs, self pairs.
+
+  Raises:
+    QpjaxError: a geometry without pairs.
+  """
+  if geom.n_pairs == 0:
+    raise QpjaxError("distances: the geometry has no pairs")
   m = robot.mjx_model
   dt = m.body_mass.dtype
   dd = mjx.kinematics(m, mjx.make_data(m).replace(qpos=jnp.asarray(q, dt)))
@@ -288,42 +325,10 @@ def distances(robot: robots.Robot, geom: Geometry, q: jax.Array) -> Distances:
   pb = dd.xpos[body] + jnp.einsum("kij,kj->ki", dd.xmat[body], jnp.asarray(geom.link_b, dt))
   r = jnp.asarray(geom.link_r, dt)
   mask = jnp.asarray(geom.ancestral, dt)[body]
-  seg = lambda idx, t: pa[idx] + t[..., None] * (pb[idx] - pa[idx])
-  d_, D_, p_, n_ = [], [], [], []
-  if len(geom.plane_link):
-    i, n, c = geom.plane_link, jnp.asarray(geom.plane_n, dt), jnp.asarray(geom.plane_c, dt)
-    ha, hb = jnp.sum(n * pa[i], -1) - c, jnp.sum(n * pb[i], -1) - c
-    p = jnp.where((ha <= hb)[:, None], pa[i], pb[i])
-    d_.append(jnp.minimum(ha, hb) - r[i])
-    D_.append(jnp.einsum("ki,kij->kj", n, _point_jac(dd.xaxis, dd.xanchor, mask[i], p)))
-    p_.append(p), n_.append(n)
-  if len(geom.box_link):
-    i = geom.box_link
-    c, R, e = (jnp.asarray(x, dt) for x in (geom.box_c, geom.box_R, geom.box_e))
-    t = _golden_min(lambda t: _box_sdf(seg(i, t), c, R, e)[0], (len(i),), dt)
-    p = seg(i, t)
-    sdf, n = _box_sdf(p, c, R, e)
-    d_.append(sdf - r[i])
-    D_.append(jnp.einsum("ki,kij->kj", n, _point_jac(dd.xaxis, dd.xanchor, mask[i], p)))
-    p_.append(p), n_.append(n)
-  if len(geom.self_a):
-    a, b = geom.self_a, geom.self_b
-    dist = lambda t: jnp.linalg.norm(seg(a, t) - _segment_point(seg(a, t), pa[b], pb[b]), axis=-1)
-    t = _golden_min(dist, (len(a),), dt)
-    p = seg(a, t)
-    p2 = _segment_point(p, pa[b], pb[b])
-    v = p - p2
-    nv = jnp.sqrt(jnp.sum(v * v, -1))
-    n = v / jnp.maximum(nv, 1e-300)[:, None]
-    d_.append(nv - r[a] - r[b])
-    Ja = _point_jac(dd.xaxis, dd.xanchor, mask[a], p)
-    Jb = _point_jac(dd.xaxis, dd.xanchor, mask[b], p2)
-    D_.append(jnp.einsum("ki,kij->kj", n, Ja - Jb))
-    p_.append(p), n_.append(n)
-  if not d_:
-    raise QpjaxError("distances: the geometry has no pairs")
-  return Distances(d=jnp.concatenate(d_), D=jnp.concatenate(D_), point=jnp.concatenate(p_),
-                   normal=jnp.concatenate(n_))
+  jac = lambda links, p: _point_jac(dd.xaxis, dd.xanchor, mask[links], p)
+  parts = [f(geom, pa, pb, r, jac, dt) for f, k in ((_plane_pairs, geom.plane_link), (_box_pairs, geom.box_link),
+                                                      (_self_pairs, geom.self_a)) if len(k)]
+  return Distances(*(jnp.concatenate(x) for x in zip(*parts)))
 
 
 def _check_options(d_s: float, d_i: float, xi: float, integration: str) -> None:

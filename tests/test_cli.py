@@ -17,7 +17,8 @@ from experiments import _cli
 from qpjax.errors import QpjaxError
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-PROGRAMS = ("bench_envs", "bench_solver", "paper", "paper_scenes", "policy", "render_episode", "sweep", "tune")
+PROGRAMS = ("bench_envs", "bench_solver", "obstacles", "paper", "paper_scenes", "policy", "render_episode", "sweep",
+            "tune")
 _S = _cli.setting
 
 
@@ -222,6 +223,7 @@ def test_program_presets(tmp_path):
     ("bench_solver", ["--sizes", "0"], ("--sizes must be >= 1",)),
     ("paper_scenes", ["--samples", "0"], ("--samples must be >= 1",)),
     ("sweep", ["--episodes", "0"], ("--episodes must be >= 1",)),
+    ("obstacles", ["--controllers", "wln@dist"], ("--controllers", "'wln@dist'")),
 ])
 def test_program_bad_input_one_line(name, argv, words, capsys, tmp_path):
   argv = [*argv, "--config", _config(tmp_path, {})]

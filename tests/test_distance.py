@@ -7,8 +7,6 @@ table: the box-only QP penetrates the obstacles, the QP with the rows keeps ever
 first-order prediction error).
 """
 
-import concurrent.futures
-
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -40,18 +38,33 @@ def geom_all(robot):
                                                 (g("link6"), g("link1"))))
 
 
+@pytest.fixture(scope="module")
+def dist_all(robot, geom_all):
+  """`distances` of `geom_all`, vmapped over NQ configurations, compiled once (level 0) for the file."""
+  fn = jax.jit(jax.vmap(lambda q: distance.distances(robot, geom_all, q)))
+  return fn.lower(jnp.zeros((NQ, 7))).compile(compiler_options=FAST)
+
+
+NQ = 24
+
+
+def _one(dist_all, q):
+  """The `Distances` at one configuration q (7,), through the batched program."""
+  return jax.tree.map(lambda x: x[0], dist_all(jnp.tile(jnp.asarray(q)[None], (NQ, 1))))
+
+
 def _configs(k, seed=0, std=0.6):
   return np.asarray(ibvs.HOME_Q) + np.random.default_rng(seed).normal(0, std, (k, 7))
 
 
-def test_distances_match_mujoco_and_finite_differences(robot, geom_all):
+def test_distances_match_mujoco_and_finite_differences(robot, geom_all, dist_all):
   """Capsule pairs: d equals mj_geomDistance to 1e-9 wherever the geoms are apart (MuJoCo's penetration depth
   of a capsule in a box is a contact estimate, not the signed distance); the flange's cylinder, taken as its
   enclosing capsule, gives a lower bound. D = dd/dq equals central differences to 1e-6."""
   m = robot.mj_model
   data = mujoco.MjData(m)
-  f = jax.jit(jax.vmap(lambda q: distance.distances(robot, geom_all, q)))
-  qs = _configs(24)
+  f = dist_all
+  qs = _configs(NQ)
   e = 1e-6
   out = f(jnp.asarray(qs))
   fd = [(f(jnp.asarray(qs + e * np.eye(7)[j])).d - f(jnp.asarray(qs - e * np.eye(7)[j])).d) / (2 * e)
@@ -76,12 +89,11 @@ def test_distances_match_mujoco_and_finite_differences(robot, geom_all):
   np.testing.assert_allclose(np.linalg.norm(np.asarray(out.normal), axis=-1), 1.0, atol=1e-12)
 
 
-def test_rows_are_the_velocity_damper(robot):
+def test_rows_are_the_velocity_damper(geom_all, dist_all):
   """G qd <= g row by row is -D qd_exec <= xi_h (d - d_s) / (d_i - d_s) for the pairs closer than d_i (hold,
   then ramp), and +inf for the others."""
-  geom = distance.distance_geometry(robot.mj_model)
-  q = jnp.asarray(_configs(1, seed=3, std=0.4)[0])
-  dist = distance.distances(robot, geom, q)
+  geom = geom_all
+  dist = _one(dist_all, _configs(1, seed=3, std=0.4)[0])
   d, D = np.asarray(dist.d), np.asarray(dist.D)
   d_s, d_i, xi, h = 0.02, 0.5, 0.7, 0.01
   qd_prev = np.random.default_rng(1).uniform(-0.3, 0.3, 7)
@@ -103,21 +115,25 @@ def test_rows_are_the_velocity_damper(robot):
   np.testing.assert_allclose(np.asarray(g_big)[near], ((d - d_s) / h)[near], rtol=1e-12)
 
 
-def test_rows_hold_a_binding_constraint(robot):
+def test_rows_hold_a_binding_constraint(robot, geom_all, dist_all):
   """One qp_control call: a task that moves a link at 1 m/s towards the wall; box only it does, with the rows
   its approach speed is the damper's (the row binds), inside the box."""
-  geom = distance.distance_geometry(robot.mj_model, obstacles=("wall",))
   q = jnp.asarray(ibvs.HOME_Q).at[0].set(0.2)  # S1 turned towards the wall (+y)
-  dist = distance.distances(robot, geom, q)
-  k = int(jnp.argmin(dist.d))
+  full = _one(dist_all, q)
+  wall = mujoco.mj_name2id(robot.mj_model, mujoco.mjtObj.mjOBJ_GEOM, "wall")
+  on_wall = np.array([b == wall for _, b in geom_all.pair_geoms()])
+  k = int(np.flatnonzero(on_wall)[np.argmin(np.asarray(full.d)[on_wall])])
+  dist = jax.tree.map(lambda x: x[k:k + 1], full)  # the closest link-wall pair alone
+  k = 0
   assert 0.02 < float(dist.d[k]) < 0.3
   lim = qpjax.JointLimits(q_min=-3.0 * jnp.ones(7), q_max=3.0 * jnp.ones(7), v_max=2.0 * jnp.ones(7),
                           a_max=1e3 * jnp.ones(7))
   A, b = dist.D[k:k + 1], jnp.asarray([-1.0])  # d_dot = -1 m/s
   h = 0.01
-  qd0, _ = qpjax.qp_control(lim, q, jnp.zeros(7), A, b, h)
   G, g = distance.distance_rows(dist, h, d_s=0.02, d_i=0.3, xi=0.5, integration="hold")
-  qd1, i1 = qpjax.qp_control(lim, q, jnp.zeros(7), A, b, h, G=G, g=g)
+  solve = jax.jit(lambda G, g: (qpjax.qp_control(lim, q, jnp.zeros(7), A, b, h)[0],
+                                qpjax.qp_control(lim, q, jnp.zeros(7), A, b, h, G=G, g=g)))
+  qd0, (qd1, i1) = solve(G, g)
   allowed = 0.5 * (float(dist.d[k]) - 0.02) / 0.28
   assert float(A[0] @ qd0) < -0.99  # box only: the task as asked
   assert float(A[0] @ qd1) == pytest.approx(-allowed, abs=1e-7)  # the row binds
@@ -126,27 +142,36 @@ def test_rows_hold_a_binding_constraint(robot):
 
 
 def test_hook_takes_q_and_stacks(robot):
-  """The runner passes q to rows models that take it; `stack_rows` concatenates the fov and distance rows."""
+  """The runner passes q to rows models that take it (and only to them); `stack_rows` concatenates the rows of
+  the models in order (fov + distance rows: shapes by abstract evaluation)."""
   scene = ibvs.make_ibvs_scene(robot)
   geom = distance.distance_geometry(robot.mj_model)
   dm, fm = distance.distance_model(geom), fov.fov_model()
-  assert runner.rows_take_q(dm) and not runner.rows_take_q(fm)
-  q = jnp.asarray(ibvs.HOME_Q)
-  obs = ibvs.observe(scene, q)
-  A, _ = ibvs.task(scene, obs, obs.s)
-  qd_prev = jnp.full(7, 0.1)
-  G, g = runner.call_rows(runner.stack_rows(fm, dm), scene, obs.s, A, 0.01, qd_prev, q)
-  Gf, gf = fm(scene, obs.s, A, 0.01, qd_prev)
-  Gd, gd = dm(scene, obs.s, A, 0.01, qd_prev, q=q)
-  np.testing.assert_array_equal(np.asarray(G), np.concatenate([Gf, Gd]))
-  np.testing.assert_array_equal(np.asarray(g), np.concatenate([gf, gd]))
-  assert G.shape == (4 * scene.m + 2 * geom.n_pairs, 7)
+  assert runner.rows_take_q(dm) and not runner.rows_take_q(fm) and runner.rows_take_q(lambda *a, **k: None)
+  seen = []
+
+  def old(scene, s, A, h, qd_prev):
+    seen.append("old")
+    return A, s
+
+  def new(scene, s, A, h, qd_prev, *, q):
+    seen.append("new")
+    return A + q[None], s + h
+  s, A, q = jnp.arange(2.0), jnp.ones((2, 3)), jnp.asarray([1.0, 2.0, 3.0])
+  G, g = runner.call_rows(runner.stack_rows(old, new), scene, s, A, 0.5, None, q)
+  np.testing.assert_array_equal(np.asarray(G), np.concatenate([A, A + q[None]]))
+  np.testing.assert_array_equal(np.asarray(g), np.concatenate([s, s + 0.5]))
+  assert seen == ["old", "new"]
+  obs = jax.eval_shape(lambda q: ibvs.observe(scene, q), jnp.zeros(7))
+  rows = jax.eval_shape(lambda s, A, q: runner.call_rows(runner.stack_rows(fm, dm), scene, s, A, 0.01, q, q),
+                        obs.s, jax.ShapeDtypeStruct((scene.m, 7), jnp.float64), jnp.zeros(7))
+  assert rows[0].shape == (4 * scene.m + 2 * geom.n_pairs, 7) and rows[1].shape == (4 * scene.m + 2 * geom.n_pairs,)
 
 
-def test_errors(robot):
+def test_errors(robot, dist_all):
   m = robot.mj_model
   geom = distance.distance_geometry(m)
-  dist = distance.distances(robot, geom, jnp.asarray(ibvs.HOME_Q))
+  dist = _one(dist_all, ibvs.HOME_Q)
   for kw, match in ((dict(d_s=-0.01), "d_s"), (dict(d_s=0.1, d_i=0.1), "d_i"), (dict(d_i=0.01), "d_i"),
                     (dict(xi=0.0), "xi"), (dict(xi=np.inf), "xi"), (dict(integration="euler"), "integration")):
     with pytest.raises(QpjaxError, match=match):
@@ -171,29 +196,26 @@ def test_errors(robot):
 
 @pytest.fixture(scope="module")
 def closed_loop(robot):
-  """Box-only and distance-rows runs of the same B episodes: one program each, compiled at once in two
-  threads at XLA optimisation level 0 (compile time dominates here)."""
+  """The same B episodes without and with the distance rows, from one program (compiled once at XLA optimisation
+  level 0: compile time dominates here): the rows model's box centres are an argument, and "box" runs it with
+  the obstacles moved 100 m away (every row off, g = +inf: the box-only QP up to `ROWS_DAMPING`, see
+  test_fov's inactive-rows check). The distances are then evaluated against the true obstacles."""
   scene = ibvs.make_ibvs_scene(robot)
   geom = distance.distance_geometry(robot.mj_model)
-  import time; t0 = time.time()
   cfg = sampling.make_config(**CLOSED_LOOP_SAMPLING)
-  eps, _ = sampling.make_sampler(scene, cfg)(jax.random.PRNGKey(0), jnp.arange(B))
-  print("sampler", time.time() - t0); t0 = time.time()
-  jobs = {}
-  for name, rows in (("box", None), ("dist", distance.distance_model(geom))):
-    fn = jax.vmap(lambda e, rows=rows: runner.run_episode(scene, qpjax.qp_control, e, T=T, stride=1, rows_model=rows))
-    jobs[name] = jax.jit(fn).lower(eps)
-  print("lower", time.time() - t0); t0 = time.time()
-  with concurrent.futures.ThreadPoolExecutor(2) as pool:
-    futs = {k: pool.submit(lambda low: low.compile(compiler_options=FAST), low) for k, low in jobs.items()}
-    exe = {k: f.result() for k, f in futs.items()}
-  print("compile", time.time() - t0); t0 = time.time()
+  key, idx = jax.random.PRNGKey(0), jnp.arange(B)
+  sample = jax.jit(lambda k, i: sampling.sample_episodes(scene, cfg, k, i)[0])
+  eps = sample.lower(key, idx).compile(compiler_options=FAST)(key, idx)
+
+  def batch(eps, box_c):
+    rows = distance.distance_model(geom._replace(box_c=box_c))
+    return jax.vmap(lambda e: runner.run_episode(scene, qpjax.qp_control, e, T=T, stride=1, rows_model=rows))(eps)
+  exe = jax.jit(batch).lower(eps, geom.box_c).compile(compiler_options=FAST)
+  runs = {name: exe(eps, jnp.asarray(box_c))
+          for name, box_c in (("box", geom.box_c + np.array([100.0, 0.0, 0.0])), ("dist", geom.box_c))}
   dist = jax.jit(jax.vmap(jax.vmap(lambda q: distance.distances(robot, geom, q).d)))
-  out = {}
-  for name, x in exe.items():
-    m, tr = x(eps)
-    out[name] = (m, np.asarray(dist(tr.q)).min(-1))  # (B, T) the closest pair at every period
-  print("run", time.time() - t0)
+  dist = dist.lower(runs["box"][1].q).compile(compiler_options=FAST)
+  out = {name: (m, np.asarray(dist(tr.q)).min(-1)) for name, (m, tr) in runs.items()}  # (B, T): the closest pair
   return out
 
 
