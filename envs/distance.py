@@ -49,7 +49,6 @@ reverse-mode gradients through `mjx.step` stay valid; penetration is measured, n
 
 from __future__ import annotations
 
-import dataclasses
 from typing import NamedTuple
 
 import jax

@@ -233,6 +233,7 @@ def test_closed_loop_keeps_links_off_the_obstacles(closed_loop):
   d_box, d_rows = closed_loop["box"][1], closed_loop["dist"][1]
   clear = d_box[:, 0] > 2 * distance.DEFAULT_D_S  # starts at least 4 cm clear
   assert clear.sum() >= B - 4
+  print("closest approach [m], rows off:", np.round(d_box.min(1), 3), "on:", np.round(d_rows.min(1), 3))
   assert int((clear & (d_box.min(1) < -TOL)).sum()) >= 3, d_box.min(1)  # the check discriminates
   assert float(d_rows[clear].min()) >= -TOL, d_rows.min(1)
   for m, _ in closed_loop.values():
