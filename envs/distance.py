@@ -161,7 +161,7 @@ def _link_segment(m: mujoco.MjModel, g: int):
 
 def default_links(m: mujoco.MjModel, skip: int = 2) -> tuple[int, ...]:
   """The capsule, sphere and cylinder geoms of the bodies that joints move, except those of the first `skip`
-  of them (the PA10's link1 and link2, the shoulder: it stays within 0.45 m of the base axis)."""
+  of them (the PA10's link1 and link2, the shoulder: within 0.35 m of the base axis, near no obstacle here)."""
   moving = [b for b in range(1, m.nbody) if _has_joint_above(m, b)][skip:]
   return tuple(g for g in range(m.ngeom) if m.geom_bodyid[g] in moving and int(m.geom_type[g]) in _LINK_TYPES)
 
@@ -182,6 +182,7 @@ def distance_geometry(m: mujoco.MjModel, obstacles=OBSTACLES, links=None, self_p
     obstacles: names or ids of world geoms, planes or boxes.
     links: names or ids of link geoms (capsules, spheres, cylinders); default `default_links(m)`.
     self_pairs: ((link geom, link geom), ...) names or ids of self-collision pairs (capsule vs capsule).
+      Pick links that are not neighbours in the chain (neighbours overlap at their joint: d < 0 always).
 
   Raises:
     QpjaxError: an unknown geom, an obstacle that is not a world plane or box, a link of another type, a
