@@ -11,7 +11,9 @@ a side table and a wall that the simulator never touches) with each controller o
 "@fov+dist" (the field-of-view rows stacked on them, `envs.runner.stack_rows`). After each run the signed
 distance of every link-obstacle pair (`envs.distance.distances`) is evaluated at the start of every period
 (steps 0..T-1, the traces). Episodes that start within 2 d_s of an obstacle are left out (counted). Outputs:
-OUT/obstacles.md (the table, the settings, the machine), OUT/obstacles.json.
+OUT/obstacles.md (the table, the settings, the machine), OUT/obstacles.json (the rows and every episode's
+closest approach per controller), OUT/obstacles.png (the distribution of the closest approach per controller;
+--fig copies it, e.g. to docs/figures/obstacles_cpu.png).
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import datetime
 import json
 import os
 import platform
+import shutil
 import sys
 import time
 
@@ -47,6 +50,7 @@ class ObstaclesConfig:
   preset: str = _S("mixture", "sampling: mixture (envs.sampling.MIXTURE, the sweep's default) or plain "
                    "(envs.sampling.DEFAULTS)", choices=("mixture", "plain"))
   out: str = _S("results/obstacles", "output folder")
+  fig: str = _S("", "also copy the PNG here (e.g. docs/figures/obstacles_cpu.png)")
 
 
 CLI = _cli.Program(ObstaclesConfig, PROG, __doc__.split("\n\n")[0])
@@ -92,6 +96,8 @@ def measure(args: ObstaclesConfig) -> tuple[list[dict], dict]:
   import jax
   import jax.numpy as jnp
 
+  from tqdm import tqdm
+
   import qpjax
   from envs import distance, ibvs, runner, sampling
 
@@ -105,7 +111,9 @@ def measure(args: ObstaclesConfig) -> tuple[list[dict], dict]:
   dist = jax.jit(jax.vmap(jax.vmap(lambda q: distance.distances(robot, geom, q).d)))
   d_s = distance.ROWS_MODELS["dist"]["d_s"]
   rows = []
-  for name in [c.strip() for c in args.controllers.split(",") if c.strip()]:
+  bar = tqdm([c.strip() for c in args.controllers.split(",") if c.strip()], desc="controllers (compile + run)")
+  for name in bar:
+    bar.set_postfix_str(name)
     ctrl, _, spec = name.partition("@")
     fn = jax.jit(jax.vmap(lambda e, spec=spec, ctrl=ctrl: runner.run_episode(
         scene, qpjax.CONTROLLERS[ctrl], e, T=args.steps, stride=1, rows_model=_rows_model(spec, geom))))
@@ -124,10 +132,11 @@ def measure(args: ObstaclesConfig) -> tuple[list[dict], dict]:
                below_d_s=int((low < d_s).sum()), success=float(np.asarray(m.success)[clear].mean()),
                limit_hit=int(hits.sum()), out_of_image=int((np.asarray(m.out_of_image)[clear] > 0).sum()),
                nonfinite=int((np.asarray(m.nonfinite)[clear] > 0).sum()),
-               episodes_per_s=args.episodes / run, compile_s=comp)
+               episodes_per_s=args.episodes / run, compile_s=comp,
+               closest_m=[float(x) for x in low])  # per kept episode, in episode order
     rows.append(row)
-    print(f"{name:16s} " + " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
-                                     for k, v in row.items() if k != "controller"), file=sys.stderr, flush=True)
+    bar.write(f"{name:16s} " + " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                                     for k, v in row.items() if k not in ("controller", "closest_m")), file=sys.stderr)
   info = dict(date=datetime.datetime.now().astimezone().isoformat(timespec="seconds"), cpu_count=os.cpu_count(),
               loadavg=list(os.getloadavg()), backend=jax.default_backend(), jax=jax.__version__,
               python=platform.python_version(), d_s=d_s, d_i=distance.ROWS_MODELS["dist"]["d_i"],
@@ -154,6 +163,34 @@ def table(rows, info, args) -> str:
   return "\n".join(lines)
 
 
+def plot(rows, info, args, path) -> None:
+  """The closest approach of each episode (min over the link-obstacle pairs and the periods), one empirical
+  distribution per controller, with the penetration line (0) and the rows' safety distance d_s."""
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  fig, ax = plt.subplots(figsize=(7.5, 4.2), dpi=150)
+  for r in rows:
+    d = np.sort(np.asarray(r["closest_m"])) * 1e3
+    ax.step(d, np.arange(1, d.size + 1) / max(d.size, 1), where="post",
+            label=f"{r['controller']} ({r['penetrating']} penetrating)", lw=1.8 if r["controller"].startswith("qp")
+            else 1.0, ls="-" if r["controller"].startswith("qp") else "--")
+  ax.axvline(0.0, color="k", lw=0.8)
+  ax.axvline(1e3 * info["d_s"], color="grey", lw=0.8, ls=":")
+  ax.text(1e3 * info["d_s"], 0.02, " d_s", color="grey", fontsize=8)
+  ax.set_xlim(-100, 400)
+  ax.set_xlabel("closest approach of a link to the table or the wall over the episode [mm] (< 0: penetration)")
+  ax.set_ylabel("fraction of episodes")
+  ax.set_title(f"Obstacle scene: {rows[0]['episodes'] if rows else 0} episodes ({args.preset}, seed {args.seed}, "
+               f"T = {args.steps}), {info['backend']}", fontsize=9)
+  ax.legend(fontsize=7, loc="lower right")
+  ax.grid(alpha=0.3)
+  fig.tight_layout()
+  fig.savefig(path)
+  plt.close(fig)
+
+
 def _main(argv=None) -> int:
   args = parse_args(argv)
   import jax
@@ -165,6 +202,11 @@ def _main(argv=None) -> int:
   md = table(rows, info, args)
   with open(os.path.join(args.out, "obstacles.md"), "w") as fh:
     fh.write(md)
+  png = os.path.join(args.out, "obstacles.png")
+  plot(rows, info, args, png)
+  if args.fig:
+    os.makedirs(os.path.dirname(args.fig) or ".", exist_ok=True)
+    shutil.copyfile(png, args.fig)
   print(md)
   return 0
 
