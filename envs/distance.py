@@ -34,7 +34,7 @@ closest point p* (the gradient of the obstacle's signed distance there) the row 
    D = n^T J_p(p^*) \quad (\text{obstacle}), \qquad D = n^T (J_p^A(p_A) - J_p^B(p_B)) \quad (\text{self}),
 
 with J_p(p) the translational Jacobian of the body point at p, J_p[:, j] = axis_j x (p - anchor_j) over the
-joints ancestral to the link's body (MJX kinematics: xpos, xmat, xaxis, xanchor).
+joints ancestral to the link's body (`envs.robots.point_jacobian` on the MJX frames `envs.robots.Frames`).
 
 The obstacle scene (`obstacle_spec`, `load_pa10_obstacles`): the PA10 MJCF plus a side table (a slab, top at
 z = 0.40 m, on the -y side of the cube) and a wall (a box, its face at y = 0.25 m), world geoms with
@@ -43,7 +43,7 @@ reverse-mode gradients through `mjx.step` stay valid; penetration is measured, n
 
     geom = distance_geometry(load_pa10_obstacles().mj_model)
     rows_model = distance_model(geom, d_s=0.02, d_i=0.30, xi=0.5)
-    run_episode(scene, qpjax.qp_control, ep, T=T, rows_model=rows_model)   # the runner passes q
+    run_episode(scene, qpjax.qp_control, ep, T=T, rows_model=rows_model)
     run_episode(..., rows_model=runner.stack_rows(fov.fov_model(), rows_model))  # with the fov rows
 """
 
@@ -55,7 +55,6 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from envs import robots
 from qpjax.errors import QpjaxError
@@ -271,12 +270,6 @@ def _golden_min(f, shape, dtype):
   return jnp.where(f(ends[1]) < f(t), ends[1], t)
 
 
-def _point_jac(xaxis, xanchor, mask, p):
-  """(k, 3, n) translational Jacobians of body points p (k, 3); mask (k, n) the joints moving each body."""
-  jl = jnp.cross(xaxis[None], p[:, None, :] - xanchor[None])  # (k, n, 3)
-  return jnp.swapaxes(jl * mask[:, :, None], 1, 2)
-
-
 def _plane_pairs(geom: Geometry, pa, pb, r, jac, dt):
   """Capsule vs plane in closed form: the nearer segment end."""
   i, n, c = geom.plane_link, jnp.asarray(geom.plane_n, dt), jnp.asarray(geom.plane_c, dt)
@@ -310,22 +303,30 @@ def _self_pairs(geom: Geometry, pa, pb, r, jac, dt):
 
 def distances(robot: robots.Robot, geom: Geometry, q: jax.Array) -> Distances:
   """Signed distances and their Jacobians of every pair of `geom` at q (n,) (jittable, vmappable; module
-  docstring). Order: plane pairs, box pairs, self pairs.
+  docstring): `frame_distances` of `envs.robots.frames` at q.
+
+  Raises:
+    QpjaxError: a geometry without pairs.
+  """
+  return frame_distances(geom, robots.frames(robot, q))
+
+
+def frame_distances(geom: Geometry, fr: robots.Frames) -> Distances:
+  """`distances` from the body and joint frames at q (e.g. ``obs.kin.frames`` of an observation: the rows model
+  reuses the kinematics the runner computed anyway). Order: plane pairs, box pairs, self pairs.
 
   Raises:
     QpjaxError: a geometry without pairs.
   """
   if geom.n_pairs == 0:
     raise QpjaxError("distances: the geometry has no pairs")
-  m = robot.mjx_model
-  dt = m.body_mass.dtype
-  dd = mjx.kinematics(m, mjx.make_data(m).replace(qpos=jnp.asarray(q, dt)))
+  dt = fr.xpos.dtype
   body = geom.link_body
-  pa = dd.xpos[body] + jnp.einsum("kij,kj->ki", dd.xmat[body], jnp.asarray(geom.link_a, dt))
-  pb = dd.xpos[body] + jnp.einsum("kij,kj->ki", dd.xmat[body], jnp.asarray(geom.link_b, dt))
+  pa = fr.xpos[body] + jnp.einsum("kij,kj->ki", fr.xmat[body], jnp.asarray(geom.link_a, dt))
+  pb = fr.xpos[body] + jnp.einsum("kij,kj->ki", fr.xmat[body], jnp.asarray(geom.link_b, dt))
   r = jnp.asarray(geom.link_r, dt)
   mask = jnp.asarray(geom.ancestral, dt)[body]
-  jac = lambda links, p: _point_jac(dd.xaxis, dd.xanchor, mask[links], p)
+  jac = lambda links, p: robots.point_jacobian(fr, mask[links], p)
   parts = [f(geom, pa, pb, r, jac, dt) for f, k in ((_plane_pairs, geom.plane_link), (_box_pairs, geom.box_link),
                                                       (_self_pairs, geom.self_a)) if len(k)]
   return Distances(*(jnp.concatenate(x) for x in zip(*parts)))
@@ -374,9 +375,10 @@ def distance_rows(dist: Distances, h, qd_prev=None, d_s: float = DEFAULT_D_S, d_
 
 def distance_model(geom: Geometry, d_s: float = DEFAULT_D_S, d_i: float = DEFAULT_D_I, xi: float = DEFAULT_XI,
                    integration: str = "both"):
-  """A `envs.runner.run_episode` ``rows_model`` that takes q: `(scene, s_used, A, h, qd_prev, *, q) ->
-  distance_rows(distances(scene.robot, geom, q), h, qd_prev, ...)` (the scene's robot must be the model that
-  `geom` was built from, or one with the same bodies).
+  """A `envs.runner.run_episode` ``rows_model``: `(scene, obs, s_used, A, h, qd_prev) ->
+  distance_rows(frame_distances(geom, obs.kin.frames), h, qd_prev, ...)`, the distances at the period's start
+  from the observation's kinematics (its robot must be the model that `geom` was built from, or one with the
+  same bodies).
 
   Raises:
     QpjaxError: bad options (`distance_rows`), a geometry without pairs.
@@ -386,9 +388,12 @@ def distance_model(geom: Geometry, d_s: float = DEFAULT_D_S, d_i: float = DEFAUL
   if geom.n_pairs == 0:
     raise QpjaxError("distance_model: the geometry has no pairs")
 
-  def rows(scene, s_used, A, h, qd_prev, *, q):
-    del s_used, A
-    return distance_rows(distances(scene.robot, geom, q), h, qd_prev, d_s, d_i, xi, integration)
+  def rows(scene, obs, s_used, A, h, qd_prev):
+    del scene, s_used, A
+    if obs.kin.frames is None:
+      raise QpjaxError("distance_model: the observation's kinematics carry no frames (envs.robots.kinematics "
+                       "gives them)")
+    return distance_rows(frame_distances(geom, obs.kin.frames), h, qd_prev, d_s, d_i, xi, integration)
   return rows
 
 

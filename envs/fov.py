@@ -96,11 +96,12 @@ def fov_rows(scene: ibvs.IbvsScene, s: jax.Array, A: jax.Array, h, qd_prev=None,
 
 
 def fov_model(margin: float = DEFAULT_MARGIN, gain: float = DEFAULT_GAIN, integration: str = "both"):
-  """A `envs.runner.run_episode` ``rows_model``: `(scene, s_used, A, h, qd_prev) -> fov_rows(...)` with these
-  options. Checked here and again against each scene's image size."""
+  """A `envs.runner.run_episode` ``rows_model``: `(scene, obs, s_used, A, h, qd_prev) -> fov_rows(scene, s_used,
+  A, h, qd_prev, ...)` with these options (the rows use the measured features, not the observation). Checked
+  here and again against each scene's image size."""
   margin, gain = float(margin), float(gain)
   _check_options(margin, gain, integration)
-  return lambda scene, s, A, h, qd_prev: fov_rows(scene, s, A, h, qd_prev, margin, gain, integration)
+  return lambda scene, obs, s, A, h, qd_prev: fov_rows(scene, s, A, h, qd_prev, margin, gain, integration)
 
 
 def make_rows_model(name: str):

@@ -95,6 +95,20 @@ class Robot:
     return float(self.mj_model.opt.timestep)
 
 
+class Frames(NamedTuple):
+  """Every body's and joint's world frame at q (`frames`; MJX kinematics, world frame, m).
+
+  Attributes:
+    xpos: (nbody, 3) body origins; xmat: (nbody, 3, 3) body rotations (world <- body).
+    xaxis: (njnt, 3) joint axes; xanchor: (njnt, 3) joint anchors.
+  """
+
+  xpos: jax.Array
+  xmat: jax.Array
+  xaxis: jax.Array
+  xanchor: jax.Array
+
+
 class Kinematics(NamedTuple):
   """Output of `kinematics` (world frame, units m and rad).
 
@@ -105,6 +119,8 @@ class Kinematics(NamedTuple):
       rows 3-5 angular velocity, both in the world frame.
     cam_pos: (3,) camera centre [m].
     cam_rot: (3, 3) world <- camera, computer-vision convention (x right, y down, z optical axis).
+    frames: the `Frames` they were computed from (for other body points: `point_jacobian`), or None
+      (a hand-made `Kinematics`).
   """
 
   pos: jax.Array
@@ -112,6 +128,7 @@ class Kinematics(NamedTuple):
   jac: jax.Array
   cam_pos: jax.Array
   cam_rot: jax.Array
+  frames: Frames | None = None
 
 
 def _tuple2(a) -> tuple:
@@ -201,6 +218,25 @@ def __getattr__(name: str):
   raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
+def frames(robot: Robot, q: jax.Array) -> Frames:
+  """Every body's and joint's world frame at joint positions q (n,) (`mjx.kinematics`; jittable)."""
+  m = robot.mjx_model
+  d = mjx.kinematics(m, mjx.make_data(m).replace(qpos=jnp.asarray(q, dtype=m.body_mass.dtype)))
+  return Frames(xpos=d.xpos, xmat=d.xmat, xaxis=d.xaxis, xanchor=d.xanchor)
+
+
+def point_jacobian(fr: Frames, mask, p: jax.Array) -> jax.Array:
+  r"""Translational Jacobians of world points p (..., 3) fixed to bodies moved by the joints in mask (..., n)
+  (1.0 for the joints ancestral to the point's body, else 0.0): (..., 3, n) with, for hinges,
+
+  .. math:: J[:, j] = \text{mask}_j\, a_j \times (p - o_j)
+
+  (a_j the joint's axis, o_j its anchor, both from ``fr``)."""
+  p = jnp.asarray(p)
+  jl = jnp.cross(fr.xaxis, p[..., None, :] - fr.xanchor)  # (..., n, 3)
+  return jnp.swapaxes(jl * jnp.asarray(mask, jl.dtype)[..., :, None], -1, -2)
+
+
 def kinematics(robot: Robot, q: jax.Array) -> Kinematics:
   """Flange pose, geometric Jacobian and camera pose at joint positions q (jittable, differentiable).
 
@@ -209,25 +245,22 @@ def kinematics(robot: Robot, q: jax.Array) -> Kinematics:
     q: (n,) joint positions [rad].
 
   Returns:
-    `Kinematics` (world frame). The Jacobian is built from MJX's joint anchors and axes:
-    J[:3, i] = axis_i x (p - anchor_i), J[3:, i] = axis_i (all joints are hinges of one serial chain
-    ancestral to the flange; joints not ancestral to the flange body get zero columns).
+    `Kinematics` (world frame), with the `Frames` it was built from. The Jacobian is built from MJX's joint
+    anchors and axes: J[:3, i] = axis_i x (p - anchor_i) (`point_jacobian`), J[3:, i] = axis_i (all joints are
+    hinges of one serial chain ancestral to the flange; joints not ancestral to the flange body get zero
+    columns).
   """
-  m = robot.mjx_model
-  d = mjx.make_data(m).replace(qpos=jnp.asarray(q, dtype=m.body_mass.dtype))
-  d = mjx.kinematics(m, d)
+  fr = frames(robot, q)
   b = robot.flange_body
-  xpos, xmat = d.xpos[b], d.xmat[b]
+  xpos, xmat = fr.xpos[b], fr.xmat[b]
   pos = xpos + xmat @ jnp.asarray(robot.site_pos_local)
   rot = xmat @ jnp.asarray(robot.site_rot_local)
-  axis, anchor = d.xaxis, d.xanchor  # (njnt, 3)
-  jlin = jnp.cross(axis, pos[None, :] - anchor)
-  ancestral = _ancestral_mask(robot.mj_model, b)
-  jac = jnp.concatenate([jlin.T, axis.T], axis=0) * jnp.asarray(ancestral)[None, :]
+  ancestral = jnp.asarray(_ancestral_mask(robot.mj_model, b))
+  jac = jnp.concatenate([point_jacobian(fr, ancestral, pos), fr.xaxis.T * ancestral[None, :]], axis=0)
   cb = robot.cam_body
-  cam_pos = d.xpos[cb] + d.xmat[cb] @ jnp.asarray(robot.cam_pos_local)
-  cam_rot = d.xmat[cb] @ jnp.asarray(robot.cam_rot_local)
-  return Kinematics(pos=pos, rot=rot, jac=jac, cam_pos=cam_pos, cam_rot=cam_rot)
+  cam_pos = fr.xpos[cb] + fr.xmat[cb] @ jnp.asarray(robot.cam_pos_local)
+  cam_rot = fr.xmat[cb] @ jnp.asarray(robot.cam_rot_local)
+  return Kinematics(pos=pos, rot=rot, jac=jac, cam_pos=cam_pos, cam_rot=cam_rot, frames=fr)
 
 
 def _ancestral_mask(m: mujoco.MjModel, body: int) -> np.ndarray:

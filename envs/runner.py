@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import inspect
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -203,30 +202,12 @@ def _segment_distance(p, a, b):
 
 LimitsModel = Callable[[JointLimits, Any, PlantParams], JointLimits]
 ServoModel = Callable[[Any, PlantParams], dict]
-RowsModel = Callable[..., tuple]  # (scene, s_used, A, h, qd_prev[, *, q]) -> (G, g); see `run_episode`
-
-
-def rows_take_q(rows_model: Callable) -> bool:
-  """Whether a rows model takes the joint positions: a keyword-capable parameter ``q`` (or ``**kwargs``).
-  Host side, on the callable's signature (static); models without it get the original five arguments."""
-  try:
-    params = inspect.signature(rows_model).parameters.values()
-  except (TypeError, ValueError):
-    return False
-  return any((p.name == "q" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)) or p.kind == p.VAR_KEYWORD
-             for p in params)
-
-
-def call_rows(rows_model: Callable, scene: ibvs.IbvsScene, s_used, A, h, qd_prev, q) -> tuple:
-  """(G, g) of a rows model at one period: ``q=q`` is passed only to models that take it (`rows_take_q`)."""
-  if rows_take_q(rows_model):
-    return rows_model(scene, s_used, A, h, qd_prev, q=q)
-  return rows_model(scene, s_used, A, h, qd_prev)
+RowsModel = Callable[..., tuple]  # (scene, obs, s_used, A, h, qd_prev) -> (G, g); see `run_episode`
 
 
 def stack_rows(*models: Callable) -> Callable:
   r"""One rows model from several (e.g. `envs.fov.fov_model()` and `envs.distance.distance_model(...)`): their
-  rows stacked, G = [G_1; G_2; ...], g = [g_1; g_2; ...] (each model gets q if it takes it).
+  rows stacked, G = [G_1; G_2; ...], g = [g_1; g_2; ...].
 
   Raises:
     QpjaxError: no model, or one that is not callable.
@@ -234,8 +215,8 @@ def stack_rows(*models: Callable) -> Callable:
   if not models or not all(callable(m) for m in models):
     raise QpjaxError(f"stack_rows: give one or more rows models (callables), got {models!r}")
 
-  def stacked(scene, s_used, A, h, qd_prev, *, q):
-    rows = [call_rows(m, scene, s_used, A, h, qd_prev, q) for m in models]
+  def stacked(scene, obs, s_used, A, h, qd_prev):
+    rows = [m(scene, obs, s_used, A, h, qd_prev) for m in models]
     return jnp.concatenate([G for G, _ in rows]), jnp.concatenate([g for _, g in rows])
   return stacked
 
@@ -270,7 +251,7 @@ def control_step(scene: ibvs.IbvsScene, controller: Callable, plant: Plant, limi
   lim = limits if limits_model is None else limits_model(limits, state, params)
   servo = {} if servo_model is None else servo_model(state, params)
   if rows_model is not None:
-    servo = dict(servo, **dict(zip(("G", "g"), call_rows(rows_model, scene, s_used, A, h, qd_cmd, state.q))))
+    servo = dict(servo, **dict(zip(("G", "g"), rows_model(scene, obs, s_used, A, h, qd_cmd))))
   qd, info = controller(lim, state.q, qd_cmd, A, b, h, J=obs.kin.jac, **servo)
   new_state, events = plant.step(state, qd, h, params)
   return StepResult(qd=qd, info=info, state=new_state, events=events)
@@ -365,13 +346,13 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
       controller gets at each step (state-dependent estimates); default: `ep.limits` every step.
     servo_model: optional `(plant_state, plant_params) -> dict` of extra controller keywords at each step
       (e.g. ``lag`` and ``qd_meas`` of `qpjax.qp_control`); default: none.
-    rows_model: optional `(scene, s_used, A, h, qd_prev) -> (G, g)`, linear inequality rows G qd <= g on the
-      command built at each step from the measured features, the task matrix and the previous command (e.g.
-      `envs.fov.fov_model`: keep the features in the image), passed to the controller as ``G=``, ``g=`` (the
-      controller must take them, as `qpjax.qp_control` does); default: none. A model that takes a keyword
-      ``q``, `(scene, s_used, A, h, qd_prev, *, q) -> (G, g)`, also gets the joint positions at the start of
-      the period (the plant state's q; `rows_take_q`), e.g. `envs.distance.distance_model` (collision
-      distances); `stack_rows(model, ...)` stacks the rows of several models.
+    rows_model: optional `(scene, obs, s_used, A, h, qd_prev) -> (G, g)`, linear inequality rows G qd <= g on
+      the command built at each step from the observation at the period's start (`ibvs.Observation`: true
+      depths, the robot's `Kinematics` with its body frames), the measured features, the task matrix and the
+      previous command, passed to the controller as ``G=``, ``g=`` (the controller must take them, as
+      `qpjax.qp_control` does); e.g. `envs.fov.fov_model` (keep the features in the image) or
+      `envs.distance.distance_model` (collision distances); `stack_rows(model, ...)` stacks the rows of several
+      models. Default: none.
 
   Returns:
     (Metrics, Trace or None).

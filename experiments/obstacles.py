@@ -7,8 +7,9 @@ The PA10 IBVS episodes of the sweep (`envs.sampling`, the default mixture: a qua
 a start near a limit, a target near the boundary singularity, gains up to 12 / s; true accelerations 0.5-2 x the
 estimates, noise, latency, depth and focal errors) run on the obstacle scene (`envs.distance.load_pa10_obstacles`:
 a side table and a wall that the simulator never touches) with each controller of --controllers: a
-`qpjax.CONTROLLERS` key, for "qp" optionally "@dist" (the distance rows, `envs.distance.ROWS_MODELS`) or
-"@fov+dist" (the field-of-view rows stacked on them, `envs.runner.stack_rows`). After each run the signed
+`qpjax.CONTROLLERS` key, for "qp" optionally rows models as in the sweep (`experiments.sweep.check_controllers`):
+"@dist" (the distance rows, `envs.distance.ROWS_MODELS`) or "@fov+dist" (the field-of-view rows stacked on
+them, `envs.runner.stack_rows`). After each run the signed
 distance of every link-obstacle pair (`envs.distance.distances`) is evaluated at the start of every period
 (steps 0..T-1, the traces). Episodes that start within 2 d_s of an obstacle are left out (counted). Outputs:
 OUT/obstacles.md (the table, the settings, the machine), OUT/obstacles.json (the rows and every episode's
@@ -34,7 +35,6 @@ from qpjax.errors import QpjaxError
 
 PROG = "python -m experiments.obstacles"
 _S = _cli.setting
-ROWS = ("dist", "fov+dist")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,7 +42,8 @@ class ObstaclesConfig:
   """The settings of the obstacle-scene measurement (`python -m experiments.obstacles --help`)."""
 
   controllers: str = _S("qp,qp@dist,qp@fov+dist,inverse_jacobian,wln,gpm,iterative_gpm",
-                        "comma-separated controllers: qpjax.CONTROLLERS keys, qp optionally @dist or @fov+dist",
+                        "comma-separated controllers: qpjax.CONTROLLERS keys, qp optionally with rows models, e.g. @dist or "
+                        "@fov+dist",
                         sep=",")
   episodes: int = _S(256, "episodes (one batch)")
   steps: int = _S(100, "control steps T")
@@ -67,28 +68,17 @@ def parse_args(argv=None) -> ObstaclesConfig:
   Raises:
     SystemExit(2): a malformed flag. QpjaxError: a count below 1, an unknown controller or rows model.
   """
-  import qpjax
+  from experiments import sweep
   r = CLI.parse(argv)
   r.at_least(episodes=1, steps=1)
   names = [c.strip() for c in r.settings.controllers.split(",") if c.strip()]
-  if not names or len(set(names)) != len(names):
-    raise QpjaxError(f"{r.where('controllers')}: give distinct controllers, got {r.settings.controllers!r}")
+  sweep.check_controllers(names, r.where("controllers"))
   for n in names:
-    ctrl, _, spec = n.partition("@")
-    if ctrl not in qpjax.CONTROLLERS:
-      raise QpjaxError(f"{r.where('controllers')}: unknown controller {ctrl!r} in {n!r}; known: "
-                       f"{sorted(qpjax.CONTROLLERS)}")
-    if spec and (spec not in ROWS or ctrl != "qp"):
-      raise QpjaxError(f"{r.where('controllers')}: {n!r}: rows models {ROWS} with the qp controller only")
+    extra = sorted(set(sweep._model_kinds(sweep.split_controller(n)[1])) - {"rows"})
+    if extra:
+      raise QpjaxError(f"{r.where('controllers')} {n}: this program runs the kinematic plant: rows models only, "
+                       f"not {' or '.join(extra)} models")
   return r.settings
-
-
-def _rows_model(spec, geom):
-  from envs import distance, fov, runner
-  if not spec:
-    return None
-  dm = distance.make_rows_model("dist", geom)
-  return dm if spec == "dist" else runner.stack_rows(fov.make_rows_model("fov"), dm)
 
 
 def measure(args: ObstaclesConfig) -> tuple[list[dict], dict]:
@@ -100,6 +90,7 @@ def measure(args: ObstaclesConfig) -> tuple[list[dict], dict]:
 
   import qpjax
   from envs import distance, ibvs, runner, sampling
+  from experiments import sweep
 
   robot = distance.load_pa10_obstacles()
   scene = ibvs.make_ibvs_scene(robot)
@@ -114,9 +105,10 @@ def measure(args: ObstaclesConfig) -> tuple[list[dict], dict]:
   bar = tqdm([c.strip() for c in args.controllers.split(",") if c.strip()], desc="controllers (compile + run)")
   for name in bar:
     bar.set_postfix_str(name)
-    ctrl, _, spec = name.partition("@")
-    fn = jax.jit(jax.vmap(lambda e, spec=spec, ctrl=ctrl: runner.run_episode(
-        scene, qpjax.CONTROLLERS[ctrl], e, T=args.steps, stride=1, rows_model=_rows_model(spec, geom))))
+    ctrl, spec = sweep.split_controller(name)
+    rows_model = sweep.controller_models(robot, spec)[2]
+    fn = jax.jit(jax.vmap(lambda e, ctrl=ctrl, rows_model=rows_model: runner.run_episode(
+        scene, qpjax.CONTROLLERS[ctrl], e, T=args.steps, stride=1, rows_model=rows_model)))
     t = time.time()
     exe = fn.lower(eps).compile()
     comp = time.time() - t

@@ -149,57 +149,75 @@ def split_controller(name: str) -> tuple[str, str | None]:
   return ctrl, (spec or None)
 
 
-def check_controllers(names) -> None:
-  """Controller names: `qpjax.CONTROLLERS` keys, optionally '@' + at most one limits, one servo and one rows
-  model joined by '+' (servo and rows models with the QP controller only).
+def _rows_registry() -> dict:
+  """{name: maker} of the named rows models: `envs.fov.ROWS_MODELS` and `envs.distance.ROWS_MODELS`."""
+  from envs import distance, fov
+  return {**{n: fov.make_rows_model for n in fov.ROWS_MODELS}, **{n: distance.make_rows_model for n in distance.ROWS_MODELS}}
+
+
+def check_controllers(names, where: str = "--controllers") -> None:
+  """Controller names: `qpjax.CONTROLLERS` keys, optionally '@' + at most one limits model, one servo model and
+  any distinct rows models joined by '+' (servo and rows models with the QP controller only; several rows
+  models are stacked, `envs.runner.stack_rows`).
 
   Raises:
-    QpjaxError: naming --controllers and the bad name.
+    QpjaxError: naming `where` (the flag or config field) and the bad name.
   """
   import qpjax
-  from envs import dynamics, fov
+  from envs import dynamics
   known = (f"known: {sorted(qpjax.CONTROLLERS)}, optionally '@' + models joined by '+': limits models "
            f"{sorted(dynamics.LIMITS_MODELS)}, servo models {sorted(dynamics.SERVO_MODELS)} (QP only), rows "
-           f"models {sorted(fov.ROWS_MODELS)} (QP only)")
+           f"models {sorted(_rows_registry())} (QP only)")
   if not names:
-    raise QpjaxError(f"--controllers: no controller given; {known}")
+    raise QpjaxError(f"{where}: no controller given; {known}")
   if len(set(names)) != len(names):
-    raise QpjaxError(f"--controllers: a name is repeated in {names}")
+    raise QpjaxError(f"{where}: a name is repeated in {names}")
   for n in names:
     ctrl, spec = split_controller(n)
     if ctrl not in qpjax.CONTROLLERS:
-      raise QpjaxError(f"--controllers {n}: unknown controller {ctrl!r}; {known}")
-    kinds = _model_kinds(spec, f"--controllers {n}", known)
+      raise QpjaxError(f"{where} {n}: unknown controller {ctrl!r}; {known}")
+    kinds = _model_kinds(spec, f"{where} {n}", known)
     for kind in ("servo", "rows"):
       if kind in kinds and qpjax.CONTROLLERS[ctrl] is not qpjax.qp_control:
-        raise QpjaxError(f"--controllers {n}: {kind} models ({kinds[kind]}) need the QP controller")
+        given = kinds[kind] if isinstance(kinds[kind], str) else "+".join(kinds[kind])
+        raise QpjaxError(f"{where} {n}: {kind} models ({given}) need the QP controller")
 
 
 def _model_kinds(spec, where="model spec", known=""):
-  """{kind: name} of a controller's model spec (after '@'), kind in limits, servo, rows.
+  """{kind: name} of a controller's model spec (after '@'), kind in limits, servo (one name each) and rows (a
+  tuple of names, in the spec's order).
 
   Raises:
-    QpjaxError: an unknown model name or two models of one kind (naming `where`).
+    QpjaxError: an unknown model name, two limits or two servo models, a repeated rows model (naming `where`).
   """
-  from envs import dynamics, fov
+  from envs import dynamics
+  rows_names = _rows_registry()
   kinds = {}
   for m in [x for x in (spec or "").split("+") if x]:
     kind = ("limits" if m in dynamics.LIMITS_MODELS else "servo" if m in dynamics.SERVO_MODELS
-            else "rows" if m in fov.ROWS_MODELS else None)
+            else "rows" if m in rows_names else None)
     if kind is None:
       raise QpjaxError(f"{where}: unknown limits, servo or rows model {m!r}; {known}")
+    if kind == "rows":
+      if m in kinds.get("rows", ()):
+        raise QpjaxError(f"{where}: the rows model {m!r} is repeated; {known}")
+      kinds["rows"] = kinds.get("rows", ()) + (m,)
+      continue
     if kind in kinds:
-      raise QpjaxError(f"{where}: at most one limits, one servo and one rows model; {known}")
+      raise QpjaxError(f"{where}: at most one limits and one servo model; {known}")
     kinds[kind] = m
   return kinds
 
 
-def _models(robot, spec):
-  """(limits_model, servo_model, rows_model) of a controller's model spec (after '@')."""
-  from envs import dynamics, fov
+def controller_models(robot, spec):
+  """(limits_model, servo_model, rows_model) of a controller's model spec (after '@'; `check_controllers`):
+  `envs.dynamics.make_models` of the limits and servo models; the rows models stacked in the spec's order."""
+  from envs import dynamics, runner
   kinds = _model_kinds(spec)
   lm, sm = dynamics.make_models(robot, "+".join(kinds[k] for k in ("limits", "servo") if k in kinds))
-  return lm, sm, (fov.make_rows_model(kinds["rows"]) if "rows" in kinds else None)
+  makers = _rows_registry()
+  rows = [makers[n](n) for n in kinds.get("rows", ())]
+  return lm, sm, (None if not rows else rows[0] if len(rows) == 1 else runner.stack_rows(*rows))
 
 
 def parse_args(argv=None) -> SweepConfig:
@@ -529,7 +547,7 @@ def setup(args: SweepConfig) -> Setup:
   check_controllers(names)
   split = {c: split_controller(c) for c in names}
   scene = ibvs.make_ibvs_scene(_process_local(robots.load_pa10()))
-  models = {c: _models(scene.robot, spec) for c, (_, spec) in split.items()}
+  models = {c: controller_models(scene.robot, spec) for c, (_, spec) in split.items()}
   cfg = sampling.make_config(**args.sampling)
   sampling.check_config(scene, cfg)
   substeps = args.substeps or plants.substeps_for(scene.robot, cfg.h_max)
@@ -1060,7 +1078,10 @@ def write_report(out: str, controllers=None, n_episodes: int | None = None) -> d
          "then often impossible). Track error: max over steps and joints of |realised - commanded velocity| "
          "at the end of a period. 'ctrl@model': the controller with models joined by '+': configuration-"
          "dependent acceleration limits (envs.dynamics.LIMITS_MODELS: torque, ...) and the lag-aware bound's "
-         "servo model (envs.dynamics.SERVO_MODELS: lag, lagdiag, lagonly; docs/lag_bounds.md)."]
+         "servo model (envs.dynamics.SERVO_MODELS: lag, lagdiag, lagonly; docs/lag_bounds.md), and rows "
+         "models, stacked in order (fov: keep the features in the image, envs.fov; dist: keep the links off "
+         "the obstacle scene's table and wall, envs.distance, whose distances this table does not report; "
+         "docs/rows.md)."]
   _atomic_write_text(os.path.join(out, "report.md"), "\n".join(md) + "\n")
   return summary
 

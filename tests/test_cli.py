@@ -223,7 +223,9 @@ def test_program_presets(tmp_path):
     ("bench_solver", ["--sizes", "0"], ("--sizes must be >= 1",)),
     ("paper_scenes", ["--samples", "0"], ("--samples must be >= 1",)),
     ("sweep", ["--episodes", "0"], ("--episodes must be >= 1",)),
-    ("obstacles", ["--controllers", "wln@dist"], ("--controllers", "'wln@dist'")),
+    ("obstacles", ["--controllers", "wln@dist"], ("--controllers wln@dist", "need the QP controller")),
+    ("obstacles", ["--controllers", "qp@lag+dist"], ("--controllers qp@lag+dist", "rows models only")),
+    ("sweep", ["--controllers", "qp@fov+dist+fov"], ("--controllers qp@fov+dist+fov", "'fov' is repeated")),
 ])
 def test_program_bad_input_one_line(name, argv, words, capsys, tmp_path):
   argv = [*argv, "--config", _config(tmp_path, {})]

@@ -141,31 +141,39 @@ def test_rows_hold_a_binding_constraint(robot, geom_all, dist_all):
   assert np.all(np.asarray(qd1) >= np.asarray(i1.lo) - 1e-12) and np.all(np.asarray(qd1) <= np.asarray(i1.hi) + 1e-12)
 
 
-def test_hook_takes_q_and_stacks(robot):
-  """The runner passes q to rows models that take it (and only to them); `stack_rows` concatenates the rows of
-  the models in order (fov + distance rows: shapes by abstract evaluation)."""
+def test_rows_hook_and_stacks(robot, dist_all):
+  """Rows models take (scene, obs, s_used, A, h, qd_prev); the distance model reads the observation's frames and
+  equals `distance_rows` of `distances` at q; `stack_rows` concatenates the rows of the models in order (fov +
+  distance rows: shapes by abstract evaluation)."""
   scene = ibvs.make_ibvs_scene(robot)
   geom = distance.distance_geometry(robot.mj_model)
   dm, fm = distance.distance_model(geom), fov.fov_model()
-  assert runner.rows_take_q(dm) and not runner.rows_take_q(fm) and runner.rows_take_q(lambda *a, **k: None)
+  q, qd = jnp.asarray(ibvs.HOME_Q), jnp.linspace(-0.3, 0.3, 7)
+  obs = ibvs.observe(scene, q)
+  G, g = dm(scene, obs, obs.s, None, 0.01, qd)
+  G0, g0 = distance.distance_rows(distance.distances(robot, geom, q), 0.01, qd)
+  np.testing.assert_array_equal(np.asarray(G), np.asarray(G0))
+  np.testing.assert_array_equal(np.asarray(g), np.asarray(g0))
   seen = []
 
-  def old(scene, s, A, h, qd_prev):
-    seen.append("old")
+  def first(scene, obs, s, A, h, qd_prev):
+    seen.append("first")
     return A, s
 
-  def new(scene, s, A, h, qd_prev, *, q):
-    seen.append("new")
-    return A + q[None], s + h
-  s, A, q = jnp.arange(2.0), jnp.ones((2, 3)), jnp.asarray([1.0, 2.0, 3.0])
-  G, g = runner.call_rows(runner.stack_rows(old, new), scene, s, A, 0.5, None, q)
-  np.testing.assert_array_equal(np.asarray(G), np.concatenate([A, A + q[None]]))
+  def second(scene, obs, s, A, h, qd_prev):
+    seen.append("second")
+    return A + obs[None], s + h
+  s, A, o = jnp.arange(2.0), jnp.ones((2, 3)), jnp.asarray([1.0, 2.0, 3.0])
+  G, g = runner.stack_rows(first, second)(scene, o, s, A, 0.5, None)
+  np.testing.assert_array_equal(np.asarray(G), np.concatenate([A, A + o[None]]))
   np.testing.assert_array_equal(np.asarray(g), np.concatenate([s, s + 0.5]))
-  assert seen == ["old", "new"]
-  obs = jax.eval_shape(lambda q: ibvs.observe(scene, q), jnp.zeros(7))
-  rows = jax.eval_shape(lambda s, A, q: runner.call_rows(runner.stack_rows(fm, dm), scene, s, A, 0.01, q, q),
-                        obs.s, jax.ShapeDtypeStruct((scene.m, 7), jnp.float64), jnp.zeros(7))
+  assert seen == ["first", "second"]
+  rows = jax.eval_shape(lambda q: runner.stack_rows(fm, dm)(scene, ibvs.observe(scene, q), ibvs.observe(scene, q).s,
+                                                            jnp.zeros((scene.m, 7)), 0.01, q), jnp.zeros(7))
   assert rows[0].shape == (4 * scene.m + 2 * geom.n_pairs, 7) and rows[1].shape == (4 * scene.m + 2 * geom.n_pairs,)
+  bare = obs._replace(kin=obs.kin._replace(frames=None))
+  with pytest.raises(QpjaxError, match="frames"):
+    dm(scene, bare, obs.s, None, 0.01, qd)
 
 
 def test_errors(robot, dist_all):
