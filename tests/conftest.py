@@ -1,4 +1,5 @@
 import os
+import shutil
 import tempfile
 
 import jax
@@ -7,14 +8,29 @@ import pytest
 jax.config.update("jax_enable_x64", True)
 
 
+def pytest_configure(config):
+  """One compilation-cache folder per pytest run, made by the controlling process (pytest-xdist's workers inherit
+  its name through the environment, so they share it) and removed when the run ends."""
+  if os.environ.get("PYTEST_XDIST_WORKER") is None and not os.environ.get("QPJAX_TEST_CACHE"):
+    config._qpjax_cache = tempfile.mkdtemp(prefix="qpjax-xla-")
+    os.environ["QPJAX_TEST_CACHE_RUN"] = config._qpjax_cache
+
+
+def pytest_unconfigure(config):
+  path = getattr(config, "_qpjax_cache", None)
+  if path is not None:
+    shutil.rmtree(path, ignore_errors=True)
+    os.environ.pop("QPJAX_TEST_CACHE_RUN", None)
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _compilation_cache():
-  """One persistent XLA compilation cache per pytest run, so that a program compiled by one test file is
-  not compiled again by another (identical programs hit the cache). QPJAX_TEST_CACHE names a folder to keep
-  it across runs."""
-  keep = os.environ.get("QPJAX_TEST_CACHE")
-  tmp = None if keep else tempfile.TemporaryDirectory(prefix="qpjax-xla-")
-  jax.config.update("jax_compilation_cache_dir", keep or tmp.name)
+  """The persistent XLA compilation cache of this pytest run (`pytest_configure`), so that a program compiled by
+  one test file, in any worker, is not compiled again by another (identical programs hit the cache).
+  QPJAX_TEST_CACHE names a folder to keep it across runs."""
+  path = os.environ.get("QPJAX_TEST_CACHE") or os.environ.get("QPJAX_TEST_CACHE_RUN")
+  tmp = None if path else tempfile.TemporaryDirectory(prefix="qpjax-xla-")
+  jax.config.update("jax_compilation_cache_dir", path or tmp.name)
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
   jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
   yield
