@@ -90,9 +90,9 @@ class PolicyConfig:
   """Static configuration of a run (sizes, plant, policy, optimiser, episode distribution)."""
 
   plant: str = "kinematic"      # one of PLANTS
-  batch: int = 32               # training episodes per gradient step (and evaluation chunk)
+  batch: int = 16               # training episodes per gradient step (and evaluation chunk)
   T: int = 100                  # control steps per episode
-  iters: int = 40               # adam steps per arm
+  iters: int = 30               # adam steps per arm
   lr: float = 1e-2              # adam learning rate
   clip_norm: float = 1.0        # global-norm gradient clipping
   hidden: int = 32              # MLP width
@@ -107,8 +107,8 @@ class PolicyConfig:
   block_prob: float = 0.5       # probability of a blocking position limit (envs.sampling)
   near_limit_prob: float = 0.25  # probability of a start near a position limit (envs.sampling)
   target_std: float = 0.2       # target configuration spread around the home pose [rad]
-  eval_episodes: int = 128      # held-out test episodes (rounded up to a multiple of batch)
-  val_episodes: int = 64        # validation episodes: learning curve and best-step selection
+  eval_episodes: int = 64       # held-out test episodes (rounded up to a multiple of batch)
+  val_episodes: int = 32        # validation episodes: learning curve and best-step selection
   eval_every: int = 10          # validation every this many steps (0: only after the last)
   remat: bool = True            # jax.checkpoint on the controller call and the plant step
   fast_compile: bool = True
@@ -670,8 +670,12 @@ def _main(argv=None):
     runs += [(f"{x} [best validation] -> layer", tr["best"][x]["params"], "layer", None) for x in arms if x != "layer"]
   for gain in a.ref_gains:  # no learning: the initial parameters (M = 0) are classical IBVS at this gain
     runs += [(f"IBVS lam={gain:g} (no learning) -> {x}", params0, x, gain) for x in arms]
+  done = {}  # (parameters, arm, gain) -> evaluation: the best step is often the last one (same parameters)
   for name, par, deployed, gain in tqdm_or_list(runs, "test", a.quiet):
-    L, ep = evaluate(step_fn, par, ARMS.index(deployed), test, cfg, lam=gain)
+    key = (id(par), deployed, gain)
+    if key not in done:
+      done[key] = evaluate(step_fn, par, ARMS.index(deployed), test, cfg, lam=gain)
+    L, ep = done[key]
     results[name] = dict(loss=L, **summarize(ep, cfg))
     per_episode[name] = {k: v.tolist() for k, v in ep.items()
                          if k in ("success", "conv_time", "worst_crossing", "hit_steps", "vel_viol", "constrained")}
