@@ -74,7 +74,7 @@ def parse_args(argv=None) -> ObstaclesConfig:
   names = [c.strip() for c in r.settings.controllers.split(",") if c.strip()]
   sweep.check_controllers(names, r.where("controllers"))
   for n in names:
-    extra = sorted(set(sweep._model_kinds(sweep.split_controller(n)[1])) - {"rows"})
+    extra = sorted(set(sweep.model_kinds(sweep.split_controller(n)[1])) - {"rows"})
     if extra:
       raise QpjaxError(f"{r.where('controllers')} {n}: this program runs the kinematic plant: rows models only, "
                        f"not {' or '.join(extra)} models")

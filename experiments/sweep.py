@@ -176,14 +176,14 @@ def check_controllers(names, where: str = "--controllers") -> None:
     ctrl, spec = split_controller(n)
     if ctrl not in qpjax.CONTROLLERS:
       raise QpjaxError(f"{where} {n}: unknown controller {ctrl!r}; {known}")
-    kinds = _model_kinds(spec, f"{where} {n}", known)
+    kinds = model_kinds(spec, f"{where} {n}", known)
     for kind in ("servo", "rows"):
       if kind in kinds and qpjax.CONTROLLERS[ctrl] is not qpjax.qp_control:
         given = kinds[kind] if isinstance(kinds[kind], str) else "+".join(kinds[kind])
         raise QpjaxError(f"{where} {n}: {kind} models ({given}) need the QP controller")
 
 
-def _model_kinds(spec, where="model spec", known=""):
+def model_kinds(spec, where="model spec", known=""):
   """{kind: name} of a controller's model spec (after '@'), kind in limits, servo (one name each) and rows (a
   tuple of names, in the spec's order).
 
@@ -213,7 +213,7 @@ def controller_models(robot, spec):
   """(limits_model, servo_model, rows_model) of a controller's model spec (after '@'; `check_controllers`):
   `envs.dynamics.make_models` of the limits and servo models; the rows models stacked in the spec's order."""
   from envs import dynamics, runner
-  kinds = _model_kinds(spec)
+  kinds = model_kinds(spec)
   lm, sm = dynamics.make_models(robot, "+".join(kinds[k] for k in ("limits", "servo") if k in kinds))
   makers = _rows_registry()
   rows = [makers[n](n) for n in kinds.get("rows", ())]
