@@ -397,6 +397,20 @@ def distance_model(geom: Geometry, d_s: float = DEFAULT_D_S, d_i: float = DEFAUL
   return rows
 
 
+def clearance_model(geom: Geometry | None = None):
+  """A `envs.runner.run_episode` ``clearance_model``: `obs -> d (p,)`, the signed distances of `geom`'s pairs
+  (default: the obstacle scene's, `distance_geometry(load_pa10_obstacles().mj_model)`) from the observation's
+  body frames, so `Metrics.clearance` is the run's closest approach [m] (< 0: penetration).
+
+  Raises:
+    QpjaxError: a geometry without pairs.
+  """
+  geom = distance_geometry(load_pa10_obstacles().mj_model) if geom is None else geom
+  if geom.n_pairs == 0:
+    raise QpjaxError("clearance_model: the geometry has no pairs")
+  return lambda obs: frame_distances(geom, obs.kin.frames).d
+
+
 def make_rows_model(name: str, geom: Geometry | None = None):
   """The named rows model of `ROWS_MODELS` on `geom` (default: the obstacle scene's)."""
   if name not in ROWS_MODELS:

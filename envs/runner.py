@@ -102,6 +102,9 @@ class Metrics(NamedTuple):
       the servo's lag and torque saturation).
     saturation: (n,) int32, periods in which the plant reported the joint's actuator saturated
       (`PlantEvents.saturated`: dynamic plant -- the total torque at its limit in some physics substep).
+    clearance: () the smallest signed distance [m] of the run's ``clearance_model`` over steps 0..T (the
+      observation at every period's start and the final one) and its pairs; < 0 = penetration; +inf without
+      a model.
   """
 
   success: jax.Array
@@ -122,6 +125,7 @@ class Metrics(NamedTuple):
   fallbacks: jax.Array
   track_error: jax.Array
   saturation: jax.Array
+  clearance: jax.Array
 
 
 class Trace(NamedTuple):
@@ -203,6 +207,7 @@ def _segment_distance(p, a, b):
 LimitsModel = Callable[[JointLimits, Any, PlantParams], JointLimits]
 ServoModel = Callable[[Any, PlantParams], dict]
 RowsModel = Callable[..., tuple]  # (scene, obs, s_used, A, h, qd_prev) -> (G, g); see `run_episode`
+ClearanceModel = Callable[[Any], jax.Array]  # obs -> signed distances (p,) [m]; see `run_episode`
 
 
 def stack_rows(*models: Callable) -> Callable:
@@ -274,6 +279,7 @@ class _Acc(NamedTuple):
   fallbacks: jax.Array
   track: jax.Array
   sat: jax.Array
+  clear: jax.Array
 
 
 def _acc_init(n: int, k: int, T: int, dtype) -> _Acc:
@@ -281,13 +287,13 @@ def _acc_init(n: int, k: int, T: int, dtype) -> _Acc:
   return _Acc(conv_step=jnp.asarray(T + 1, jnp.int32), sq_err=jnp.zeros((), dtype), hits=jnp.zeros(n, jnp.int32),
               worst=zn, cross_sum=jnp.zeros((), dtype), vviol=zn, aviol=zn, dev_max=jnp.zeros(k, dtype),
               dev_sum=jnp.zeros(k, dtype), out=i0, nonfinite=i0, fallbacks=i0, track=zn,
-              sat=jnp.zeros(n, jnp.int32))
+              sat=jnp.zeros(n, jnp.int32), clear=jnp.asarray(jnp.inf, dtype))
 
 
 def _acc_update(a: _Acc, t, T: int, tol_px: float, true_limits: JointLimits, h, image, r: StepResult,
                 qd_prev, finite) -> _Acc:
-  """Fold one period into the sums: `image` = (err, dev, vis) at the period's start."""
-  err, dev, vis = image
+  """Fold one period into the sums: `image` = (err, dev, vis, clearance) at the period's start."""
+  err, dev, vis, clear = image
   tl, ev, qd = true_limits, r.events, r.qd
   acc = (qd - qd_prev) / h
   return _Acc(
@@ -303,12 +309,13 @@ def _acc_update(a: _Acc, t, T: int, tol_px: float, true_limits: JointLimits, h, 
       nonfinite=a.nonfinite + (~finite).astype(jnp.int32),
       fallbacks=a.fallbacks + jnp.asarray(r.info.fallback).astype(jnp.int32),
       track=jnp.maximum(a.track, jnp.abs(r.state.qd - qd)),
-      sat=a.sat + ev.saturated.astype(jnp.int32))
+      sat=a.sat + ev.saturated.astype(jnp.int32),
+      clear=jnp.minimum(a.clear, clear))
 
 
 def _acc_finalize(a: _Acc, T: int, tol_px: float, h, image_T, finite_T) -> Metrics:
   """The `Metrics` from the sums and the final observation's image terms."""
-  err_T, dev_T, vis_T = image_T
+  err_T, dev_T, vis_T, clear_T = image_T
   conv_step = jnp.where((err_T < tol_px) & (a.conv_step > T), T, a.conv_step)
   return Metrics(
       success=err_T < tol_px, converged=conv_step <= T, conv_step=conv_step,
@@ -317,7 +324,7 @@ def _acc_finalize(a: _Acc, T: int, tol_px: float, h, image_T, finite_T) -> Metri
       vel_violation=jnp.maximum(a.vviol, 0.0), acc_violation=jnp.maximum(a.aviol, 0.0),
       line_dev_max=jnp.maximum(a.dev_max, dev_T), line_dev_mean=(a.dev_sum + dev_T) / (T + 1),
       out_of_image=a.out + (~vis_T).astype(jnp.int32), nonfinite=a.nonfinite + (~finite_T).astype(jnp.int32),
-      fallbacks=a.fallbacks, track_error=a.track, saturation=a.sat)
+      fallbacks=a.fallbacks, track_error=a.track, saturation=a.sat, clearance=jnp.minimum(a.clear, clear_T))
 
 
 class _Carry(NamedTuple):
@@ -330,8 +337,8 @@ class _Carry(NamedTuple):
 
 def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: int, plant: Plant | None = None,
                 tol_px: float = 1.0, stride: int = 0, limits_model: LimitsModel | None = None,
-                servo_model: ServoModel | None = None,
-                rows_model: RowsModel | None = None) -> tuple[Metrics, Trace | None]:
+                servo_model: ServoModel | None = None, rows_model: RowsModel | None = None,
+                clearance_model: ClearanceModel | None = None) -> tuple[Metrics, Trace | None]:
   """Run one episode of T control steps (jittable; vmap over `ep` for a batch).
 
   Args:
@@ -353,6 +360,9 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
       `qpjax.qp_control` does); e.g. `envs.fov.fov_model` (keep the features in the image) or
       `envs.distance.distance_model` (collision distances); `stack_rows(model, ...)` stacks the rows of several
       models. Default: none.
+    clearance_model: optional `obs -> d (p,)`, signed distances [m] at an observation (e.g.
+      `envs.distance.clearance_model`: link-obstacle distances), measured at every period's start and at the
+      end; their minimum is `Metrics.clearance`. It only measures (the controller does not see it).
 
   Returns:
     (Metrics, Trace or None).
@@ -371,7 +381,9 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
     err = _feature_error(obs.s, ep.s_star)
     dev = _segment_distance(obs.s.reshape(k, 2), s0_pts, star_pts)
     vis = jnp.all(servo.in_image(obs.s.reshape(k, 2), obs.Z, scene.width, scene.height))
-    return err, dev, vis
+    clear = (jnp.asarray(jnp.inf, err.dtype) if clearance_model is None
+             else jnp.min(jnp.asarray(clearance_model(obs), err.dtype)))
+    return err, dev, vis, clear
 
   def step(c: _Carry, t):
     q = c.plant.q
@@ -408,11 +420,13 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
 def make_runner(scene: ibvs.IbvsScene, controller: Callable, *, T: int, plant: Plant | None = None,
                 tol_px: float = 1.0, stride: int = 0, batched: bool = True,
                 limits_model: LimitsModel | None = None, servo_model: ServoModel | None = None,
-                rows_model: RowsModel | None = None) -> Callable[[Episode], tuple]:
+                rows_model: RowsModel | None = None,
+                clearance_model: ClearanceModel | None = None) -> Callable[[Episode], tuple]:
   """A jitted `episodes -> (Metrics, Trace | None)`; vmapped over a leading batch axis when `batched`.
 
   Compile once per (T, batch shape); reuse the returned function.
   """
   fn = functools.partial(run_episode, scene, controller, T=T, plant=plant, tol_px=tol_px, stride=stride,
-                         limits_model=limits_model, servo_model=servo_model, rows_model=rows_model)
+                         limits_model=limits_model, servo_model=servo_model, rows_model=rows_model,
+                         clearance_model=clearance_model)
   return jax.jit(jax.vmap(fn) if batched else fn)

@@ -82,11 +82,11 @@ PLANTS = ("kinematic", "dynamic")
 
 FACTORS = ("accel_ratio", "depth_scale", "focal_scale", "noise_std", "latency", "payload", "h", "start_err",
            "block", "near_limit", "stretch", "lam")
-STAMP_KEYS = ("episodes", "steps", "chunk", "plant", "substeps", "seed", "tol_px", "float32")
+STAMP_KEYS = ("episodes", "steps", "chunk", "plant", "substeps", "seed", "tol_px", "float32", "obstacles")
 # the files that define the episodes and the per-episode metrics (relative to the repository root): a resumed
 # run refuses chunks made when their SHA-256 differed. experiments/ (chunking, report) is not among them.
 EPISODE_SOURCES = ("envs/sampling.py", "envs/runner.py", "envs/plants.py", "envs/ibvs.py", "envs/robots.py",
-                   "envs/dynamics.py", "envs/fov.py", "envs/assets/*.xml", "qpjax/*.py")
+                   "envs/dynamics.py", "envs/fov.py", "envs/distance.py", "envs/assets/*.xml", "qpjax/*.py")
 MANIFEST = "manifest.json"
 _warn = functools.partial(_cli.warn, PROG)
 
@@ -118,6 +118,9 @@ class SweepConfig:
   tol_px: float = _S(1.0, "success tolerance [px]")
   float32: bool = _S(False, "single precision (default: float64)")
   cache_dir: str = _S(os.path.expanduser("~/.cache/qpjax/xla"), "persistent compilation cache ('' = off)")
+  obstacles: bool = _S(False, "measure every episode's closest approach of the arm's links to the obstacle scene's "
+                       "table and wall (envs.distance; the simulator never touches them): the report's "
+                       "penetration column; the dist rows keep the links off them")
   compile_workers: int = _S(2, "parallel compiles")
   max_chunks: int = _S(0, "stop after writing this many chunk files (0 = all; for tests / time slicing)")
   distributed: bool = _S(False, "multi-process: envs.sharding.initialize_distributed() (docs/sweep_runs.md)")
@@ -590,8 +593,9 @@ class Programs:
     import jax
 
     import qpjax
-    from envs import runner, sampling, sharding
+    from envs import distance, runner, sampling, sharding
     self.args, self.needed = args, needed
+    clearance = distance.clearance_model() if args.obstacles else None
     self.mesh = sharding.episode_mesh()
     self.B = sharding.padded_size(args.chunk, self.mesh)
     self.key = jax.random.PRNGKey(args.seed)
@@ -600,7 +604,7 @@ class Programs:
     self.runners = {n: sharding.shard_batched(jax.vmap(functools.partial(
         runner.run_episode, st.scene, qpjax.CONTROLLERS[st.split[n][0]], T=args.steps, plant=st.plant,
         tol_px=args.tol_px, limits_model=st.models[n][0], servo_model=st.models[n][1],
-        rows_model=st.models[n][2])), self.mesh)
+        rows_model=st.models[n][2], clearance_model=clearance)), self.mesh)
         for n in needed}
     self.timing = {n: dict(compile_s=0.0, run_s=0.0, episodes=0) for n in st.names + ["_sampler"]}
     self.compiled = {}
@@ -770,6 +774,8 @@ def episode_table(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     cols["track_error"] = m("track_error").max(-1)
   if "m_saturation" in data:
     cols["saturation"] = m("saturation").max(-1)
+  if "m_clearance" in data and np.isfinite(data["m_clearance"]).any():  # --obstacles
+    cols["clearance"] = m("clearance")
   return cols
 
 
@@ -819,7 +825,11 @@ def summarize(cols: dict[str, np.ndarray]) -> dict:
       p99_track_error=float(np.quantile(cols["track_error"], 0.99)) if n and "track_error" in cols else None,
       blocked_episodes=int((cols["block"] >= 0).sum()) if "block" in cols else 0,
       blocked_success=(float(cols["success"][cols["block"] >= 0].mean())
-                       if "block" in cols and (cols["block"] >= 0).any() else None))
+                       if "block" in cols and (cols["block"] >= 0).any() else None),
+      **({} if "clearance" not in cols or not n else dict(
+          penetrating_episodes=int((cols["clearance"] < 0).sum()),
+          deepest_penetration_m=float(max(0.0, -cols["clearance"].min())),
+          median_clearance_m=float(np.median(cols["clearance"])))))
 
 
 def _bins(x: np.ndarray, nb: int = 8):
@@ -1038,11 +1048,13 @@ def write_report(out: str, controllers=None, n_episodes: int | None = None) -> d
            f"seed {stamp.get('seed')}, success tolerance {stamp.get('tol_px')} px.", "",
            "Sampling: " + ", ".join(f"{k}={v}" for k, v in stamp.get("sampling", {}).items() if k != "q_home"),
            ""]
+  obst = any("penetrating_episodes" in x for x in summary.values())
   md += ["| controller | episodes | success [95% CI] | median conv. time [s] | limit-hit episodes | "
          "crossing episodes (max [rad]) | vel. viol. episodes (max) | acc. viol. episodes (max) | "
          "non-finite episodes | out-of-image episodes | blocked: episodes (success) | "
-         "track error median / p99 [rad/s] | episodes/s |",
-         "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+         "track error median / p99 [rad/s] | " + ("penetrating episodes (deepest [mm]) | " if obst else "") +
+         "episodes/s |",
+         "|---" * (14 if obst else 13) + "|"]
   for n, s in summary.items():
     eps = (timing.get(n) or {}).get("episodes_per_s")
     mct = s["median_conv_time_s"]
@@ -1053,7 +1065,9 @@ def write_report(out: str, controllers=None, n_episodes: int | None = None) -> d
               f"{s['acc_violation_episodes']} ({s['acc_violation_max']:.3g}) | {s['nonfinite_episodes']} | "
               f"{s['out_of_image_episodes']} | {s['blocked_episodes']} ({_fmt(s['blocked_success'])}) | "
               f"{_fmt(s['median_track_error'])} / {_fmt(s['p99_track_error'])} | "
-              f"{'-' if eps is None else f'{eps:.0f}'} |")
+              + (f"{s['penetrating_episodes']} ({1e3 * s['deepest_penetration_m']:.3g}) | "
+                 if "penetrating_episodes" in s else "- | " if obst else "")
+              + f"{'-' if eps is None else f'{eps:.0f}'} |")
   crossing_rows = [(n, b) for n, b in breakdown.items() if sum(b["episodes_by_joint"])]
   if crossing_rows:
     md += ["", "Where the crossings are (joint-episodes; a crossing counts at every joint that crossed):", "",
@@ -1080,8 +1094,9 @@ def write_report(out: str, controllers=None, n_episodes: int | None = None) -> d
          "dependent acceleration limits (envs.dynamics.LIMITS_MODELS: torque, ...) and the lag-aware bound's "
          "servo model (envs.dynamics.SERVO_MODELS: lag, lagdiag, lagonly; docs/lag_bounds.md), and rows "
          "models, stacked in order (fov: keep the features in the image, envs.fov; dist: keep the links off "
-         "the obstacle scene's table and wall, envs.distance, whose distances this table does not report; "
-         "docs/rows.md)."]
+         "the obstacle scene's table and wall, envs.distance; --obstacles reports the penetrations; "
+         "docs/rows.md). Penetrating (--obstacles): episodes whose closest link-obstacle signed distance over "
+         "steps 0..T was below 0 (envs.distance.clearance_model; deepest in mm)."]
   _atomic_write_text(os.path.join(out, "report.md"), "\n".join(md) + "\n")
   return summary
 

@@ -217,7 +217,9 @@ def closed_loop(robot):
 
   def batch(eps, box_c):
     rows = distance.distance_model(geom._replace(box_c=box_c))
-    return jax.vmap(lambda e: runner.run_episode(scene, qpjax.qp_control, e, T=T, stride=1, rows_model=rows))(eps)
+    clear = distance.clearance_model(geom)  # the true obstacles: Metrics.clearance
+    return jax.vmap(lambda e: runner.run_episode(scene, qpjax.qp_control, e, T=T, stride=1, rows_model=rows,
+                                                 clearance_model=clear))(eps)
   exe = jax.jit(batch).lower(eps, geom.box_c).compile(compiler_options=FAST)
   runs = {name: exe(eps, jnp.asarray(box_c))
           for name, box_c in (("box", geom.box_c + np.array([100.0, 0.0, 0.0])), ("dist", geom.box_c))}
@@ -244,5 +246,10 @@ def test_closed_loop_keeps_links_off_the_obstacles(closed_loop):
   print("closest approach [m], rows off:", np.round(d_box.min(1), 3), "on:", np.round(d_rows.min(1), 3))
   assert int((clear & (d_box.min(1) < -TOL)).sum()) >= 3, d_box.min(1)  # the check discriminates
   assert float(d_rows[clear].min()) >= -TOL, d_rows.min(1)
-  for m, _ in closed_loop.values():
+  for m, d in closed_loop.values():
     assert int(np.sum(np.asarray(m.nonfinite))) == 0
+    # Metrics.clearance: the minimum over steps 0..T, so at most the traces' (0..T-1) and equal to it unless the
+    # final state is the closest (exactly: the same distances from the same frames)
+    c = np.asarray(m.clearance)
+    assert np.all(c <= d.min(1) + 1e-12), (c, d.min(1))
+    assert np.mean(np.abs(c - d.min(1)) <= 1e-12) >= 0.75, (c, d.min(1))

@@ -96,8 +96,8 @@ def test_shapes_and_finite(batched, scene):
                 line_dev_mean=(B, k), out_of_image=(B,), nonfinite=(B,), fallbacks=(B,))
   for name, shp in shapes.items():
     assert getattr(m, name).shape == shp, name
-  for x in jax.tree_util.tree_leaves(m):
-    assert np.all(np.isfinite(np.asarray(x, float)))
+  for name, x in m._asdict().items():  # every metric finite; the clearance is +inf without a clearance model
+    assert np.all(np.asarray(x, float) == np.inf) if name == "clearance" else np.all(np.isfinite(np.asarray(x, float))), name
   assert tr.q.shape == (B, T // 10, n) and tr.s.shape == (B, T // 10, 4) and tr.err.shape == (B, T // 10)
   assert np.all(m.nonfinite == 0) and np.all(m.fallbacks == 0)
 

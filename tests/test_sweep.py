@@ -653,3 +653,22 @@ def test_every_figure_has_provenance():
     cols = [c.strip() for c in rows[f].split("|")[1:-1]]
     assert "python -m experiments." in cols[1], f
     assert re.fullmatch(r"`?[0-9a-f]{7,40}`?", cols[2]), (f, cols[2])
+
+
+def test_clearance_columns_only_with_obstacles():
+  """--obstacles: `Metrics.clearance` becomes the summary's penetration counts; without it (+inf) no column."""
+  N, n, k = 4, 7, 4
+  data = {"index": np.arange(N), "m_success": np.array([1, 0, 1, 1], bool), "m_converged": np.array([1, 0, 1, 1], bool)}
+  for name in ("conv_step", "conv_time", "final_err", "mean_sq_err", "crossing_sum", "out_of_image", "nonfinite",
+               "fallbacks"):
+    data[f"m_{name}"] = np.zeros(N)
+  for name in ("limit_hits", "worst_crossing", "vel_violation", "acc_violation", "track_error", "saturation"):
+    data[f"m_{name}"] = np.zeros((N, n))
+  for name in ("line_dev_max", "line_dev_mean"):
+    data[f"m_{name}"] = np.zeros((N, k))
+  data["m_clearance"] = np.array([0.1, -0.004, 0.2, 0.05])
+  s = sweep.summarize(sweep.episode_table(data))
+  assert s["penetrating_episodes"] == 1 and s["deepest_penetration_m"] == 0.004
+  assert s["median_clearance_m"] == pytest.approx(0.075)
+  data["m_clearance"] = np.full(N, np.inf)
+  assert "penetrating_episodes" not in sweep.summarize(sweep.episode_table(data))
