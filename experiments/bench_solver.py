@@ -21,6 +21,12 @@ Sections (every peer is measured in the same run, on the same problems):
 4. control loop: the iterations `qp_control` needs on the sweep's own problems (the IBVS scene,
    `envs.sampling` episodes, kinematic plant; the step of `envs.runner.run_episode`), cold and warm
    started from the previous step's active set.
+5. rows (`--rows`, p in {4, 16} by default): `qpjax.solve_lsq` with p inequality rows G x <= g
+   besides the box (`make_row_problems`: feasible by construction, damping 1e-6 ||A||_F^2 so
+   that x* is unique), float64, against daqp (box as simple bounds, rows as general
+   constraints, Python loop) and qpax (box and rows stacked, vmap) on the same problems:
+   errors in x, objective and violation against daqp at primal_tol 1e-12, and problems/s at
+   `--rows-sizes`. Needs daqp (the reference); jaxopt's BoxCDQP takes no rows.
 
 Problem families (SPEC section 4): Gaussian A, rank-deficient A, ill-conditioned A (condition
 number 10^U(0, 8)); m rows, n = 7 variables; narrow or wide boxes, asymmetric boxes not
@@ -75,6 +81,23 @@ def make_problems(rng: np.random.Generator, count: int, m: int, n: int = 7,
   return dict(A=A, b=b, lo=lo, hi=hi, family=fam)
 
 
+def make_row_problems(rng: np.random.Generator, count: int, m: int, p: int, n: int = 7,
+                      slack_zero: float = 0.25):
+  """`count` problems of `make_problems` (finite boxes) with p inequality rows G x <= g,
+  feasible by construction: g = G x_f + slack for a point x_f inside the box (at 10..90 % of
+  each bound's width), slack_k = U(0, 0.3) ||G_k|| max(hi - lo), 0 for a fraction slack_zero
+  of the rows (tight at x_f). Rows G_k ~ N(0, I) 10^U(-1, 1). The task target lies outside
+  the box, so rows are often active at the optimum. Dict of make_problems' arrays plus
+  G (count, p, n), g (count, p) and x_f (count, n)."""
+  P = make_problems(rng, count, m, n, p_inf=0.0)
+  lo, hi = P["lo"], P["hi"]
+  xf = lo + (hi - lo) * rng.uniform(0.1, 0.9, (count, n))
+  G = rng.standard_normal((count, p, n)) * 10.0 ** rng.uniform(-1, 1, (count, p, 1))
+  slack = rng.uniform(0, 0.3, (count, p)) * np.linalg.norm(G, axis=2) * (hi - lo).max(1)[:, None]
+  slack = np.where(rng.random((count, p)) < slack_zero, 0.0, slack)
+  return dict(P, G=G, g=np.einsum("bij,bj->bi", G, xf) + slack, x_f=xf)
+
+
 # ---------------------------------------------------------------------------
 # The benchmark.
 
@@ -127,13 +150,34 @@ def _latency(calls: dict, reps: int) -> dict:
   return {k: (float(np.median(v) * 1e6), float(np.quantile(v, 0.99) * 1e6)) for k, v in ts.items()}
 
 
-def _daqp_solve(daqp, A, b, lo, hi):
-  """daqp (C, through its Python API) on min 1/2||Ax - b||^2, lo <= x <= hi (H = A^T A; daqp
-  regularises a singular H by proximal iterations, its default eps_prox < 0)."""
-  H = A.T @ A
-  x, *_ = daqp.solve(H, -(A.T @ b), np.zeros((0, A.shape[1])), np.clip(hi, -1e30, 1e30),
-                     np.clip(lo, -1e30, 1e30), np.zeros(A.shape[1], dtype=np.intc))
-  return np.clip(x, lo, hi)  # daqp's bounds hold to its primal_tol
+def _daqp_solve(daqp, A, b, lo, hi, G=None, g=None, damping=0.0, full=False, **settings):
+  """daqp (C, through its Python API) on min 1/2||Ax - b||^2 (+ 1/2 damping ||A||_F^2 ||x||^2),
+  lo <= x <= hi (simple bounds), G x <= g (general constraints, optional); H = A^T A (daqp
+  regularises a singular H by proximal iterations, its default eps_prox < 0). `settings` go to
+  daqp.solve (primal_tol, ...). Returns x clipped to the box, or with full=True (x, exitflag)."""
+  n = A.shape[1]
+  H = A.T @ A + damping * np.sum(A * A) * np.eye(n)
+  Gc = np.zeros((0, n)) if G is None else G
+  up = np.clip(hi, -1e30, 1e30) if G is None else np.concatenate([np.clip(hi, -1e30, 1e30), g])
+  low = np.clip(lo, -1e30, 1e30) if G is None else np.concatenate([np.clip(lo, -1e30, 1e30),
+                                                                   np.full(len(g), -1e30)])
+  x, _, flag, _ = daqp.solve(H, -(A.T @ b), Gc, up, low, np.zeros(len(up), dtype=np.intc), **settings)
+  x = np.clip(x, lo, hi)  # daqp's bounds hold to its primal_tol
+  return (x, flag) if full else x
+
+
+def _qpax_ineq(lo, hi, G=None, g=None):
+  """qpax's inequality form (Gq x <= h) of the box lo <= x <= hi and the rows G x <= g: infinite
+  bounds at 1e6 max(|finite bound|, 1), lo == hi widened by a hair (qpax needs a strict interior)."""
+  import jax.numpy as jnp
+  n = lo.shape[0]
+  big = 1e6 * jnp.maximum(jnp.max(jnp.where(jnp.isfinite(hi), jnp.abs(hi), 0.0)), 1.0)
+  Gq = jnp.concatenate([jnp.eye(n, dtype=lo.dtype), -jnp.eye(n, dtype=lo.dtype)])
+  h = jnp.concatenate([jnp.minimum(hi, big), -jnp.maximum(lo, -big)])
+  h = h + jnp.concatenate([jnp.where(hi == lo, 1e-12 * big, 0.0)] * 2)
+  if G is None:
+    return Gq, h
+  return jnp.concatenate([Gq, G.astype(lo.dtype)]), jnp.concatenate([h, g.astype(lo.dtype)])
 
 
 def _peer_solvers(dt):
@@ -161,11 +205,7 @@ def _peer_solvers(dt):
     def one(A, b, lo, hi):
       H, c = qp_data(A, b)
       n = A.shape[1]
-      big = 1e6 * jnp.maximum(jnp.max(jnp.where(jnp.isfinite(hi), jnp.abs(hi), 0.0)), 1.0)
-      G = jnp.concatenate([jnp.eye(n, dtype=A.dtype), -jnp.eye(n, dtype=A.dtype)])
-      h = jnp.concatenate([jnp.minimum(hi, big), -jnp.maximum(lo, -big)])
-      # lo == hi: qpax needs a strict interior; widen by a hair and clip afterwards
-      h = h + jnp.concatenate([jnp.where(hi == lo, 1e-12 * big, 0.0)] * 2)
+      G, h = _qpax_ineq(lo, hi)  # lo == hi widened by a hair: clip afterwards
       x = qpax.solve_qp(H, c, jnp.zeros((0, n), A.dtype), jnp.zeros((0,), A.dtype), G, h)[0]
       return jnp.clip(x, lo, hi)
     peers["qpax (IPM, vmap)"] = ("jax", jax.jit(jax.vmap(one)))
@@ -242,6 +282,156 @@ def control_loop(episodes: int, steps: int, seed: int = 0) -> dict:
               converged=float(conv.mean()), wall_s=wall)
 
 
+ROWS_DAMPING = 1e-6  # the rows section's Tikhonov term, relative to ||A||_F^2: a unique optimum x*
+ROWS_TOL = 1e-6  # the rows section's 'ok': x error, objective error and violation all below it
+ROWS_KEYS = ("A", "b", "lo", "hi", "G", "g")
+
+
+def _row_peer_solvers(damping: float = ROWS_DAMPING):
+  """name -> (kind, batched solver(A, b, lo, hi, G, g)) for the installed peers that take rows,
+  all on min 1/2||Ax - b||^2 + 1/2 damping ||A||_F^2 ||x||^2 s.t. the box and G x <= g, default
+  settings: daqp (box as simple bounds, rows as general constraints; a Python loop) and qpax
+  (box and rows stacked in its G, vmap). jaxopt's BoxCDQP takes no rows (not run)."""
+  import jax
+  import jax.numpy as jnp
+  peers = {}
+  try:
+    import daqp
+
+    def daqp_loop(A, b, lo, hi, G, g):
+      return np.stack([_daqp_solve(daqp, A[k], b[k], lo[k], hi[k], G[k], g[k], damping)
+                       for k in range(A.shape[0])])
+    peers["daqp (C, Python loop)"] = ("loop", daqp_loop)
+  except ImportError:
+    pass
+  try:
+    import qpax
+
+    def one(A, b, lo, hi, G, g):
+      n = A.shape[1]
+      H = A.T @ A + damping * jnp.sum(A * A) * jnp.eye(n, dtype=A.dtype)
+      Gq, h = _qpax_ineq(lo, hi, G, g)
+      x = qpax.solve_qp(H, -(A.T @ b), jnp.zeros((0, n), A.dtype), jnp.zeros((0,), A.dtype), Gq, h)[0]
+      return jnp.clip(x, lo, hi)
+    peers["qpax (IPM, vmap)"] = ("jax", jax.jit(jax.vmap(one)))
+  except ImportError:
+    pass
+  return peers
+
+
+def row_reference(P: dict, damping: float = ROWS_DAMPING):
+  """The reference optimum of each row problem: daqp at tight tolerances (primal_tol 1e-12,
+  iter_limit 10^5), and its exit flags (1 = optimal). Raises ImportError without daqp."""
+  import daqp
+  out = [_daqp_solve(daqp, *[P[k][i] for k in ROWS_KEYS], damping, full=True, primal_tol=1e-12,
+                     iter_limit=100000) for i in range(P["A"].shape[0])]
+  return np.stack([x for x, _ in out]), np.array([f for _, f in out])
+
+
+def row_errors(P: dict, x, x_ref, damping: float = ROWS_DAMPING) -> dict:
+  """Per-problem errors of solutions x (count, n) against x_ref: 'x' = max|x - x_ref| / max(hi - lo),
+  'objective' = |f - f_ref| / max(f_ref, 1e-12 f(0)) with f the damped objective, 'violation' =
+  the largest of max_k (G_k x - g_k)^+ / ||G_k|| and the box violation, over max(hi - lo);
+  non-finite x: inf."""
+  x = np.asarray(x, np.float64)
+  A, b, lo, hi, G, g = (P[k] for k in ROWS_KEYS)
+  scale = np.maximum((hi - lo).max(1), 1e-300)
+
+  def f(v):
+    r = np.einsum("bij,bj->bi", A, v) - b
+    return 0.5 * np.sum(r * r, 1) + 0.5 * damping * np.sum(A * A, (1, 2)) * np.sum(v * v, 1)
+
+  f_ref = f(x_ref)
+  f0 = 0.5 * np.sum(b * b, 1)
+  rows = np.max(np.maximum(np.einsum("bij,bj->bi", G, x) - g, 0) / np.linalg.norm(G, axis=2), 1)
+  box = np.max(np.maximum(np.maximum(lo - x, x - hi), 0), 1)
+  finite = np.all(np.isfinite(x), 1)
+  bad = lambda v: np.where(finite, v, np.inf)
+  return dict(x=bad(np.max(np.abs(x - x_ref), 1) / scale),
+              objective=bad(np.abs(f(x) - f_ref) / np.maximum(f_ref, 1e-12 * f0)),
+              violation=bad(np.maximum(rows, box) / scale))
+
+
+def _summary(e: dict, tol: float = ROWS_TOL) -> dict:
+  """max / median of each error of `row_errors`, and the fraction of problems with all three <= tol."""
+  ok = (e["x"] <= tol) & (e["objective"] <= tol) & (e["violation"] <= tol)
+  return dict(ok=float(ok.mean()), problems=int(ok.size),
+              **{f"{k}_{q}": float(fn(v)) for k, v in e.items() for q, fn in (("p50", np.median), ("max", np.max))})
+
+
+def rows_benchmark(ps, m: int, count: int, sizes, repeats: int, seed: int = 0, peers: bool = True,
+                   peer_max_batch: int = 16384, damping: float = ROWS_DAMPING) -> dict:
+  """The rows section: for each p in `ps`, `make_row_problems` (n = 7, m task rows), float64;
+  accuracy of `qpjax.solve_lsq` and the peers (`_row_peer_solvers`) on the first `count`
+  problems against `row_reference`, throughput (problems/s, best of `repeats` calls; daqp:
+  the rate of a loop over min(2000, B) problems) at batch sizes `sizes`. Same problems for
+  every solver. Returns {"p": {accuracy, throughput, reference}} (keys as strings)."""
+  import jax
+  import jax.numpy as jnp
+  import qpjax
+  peer_fns = _row_peer_solvers(damping) if peers else {}
+  f = jax.jit(jax.vmap(lambda A, b, lo, hi, G, g: qpjax.solve_lsq(A, b, lo, hi, G=G, g=g, damping=damping)))
+  out = {}
+  for p in ps:
+    P = make_row_problems(np.random.default_rng(seed + 100 + p), max(count, *sizes), m, p)
+    acc = {k: P[k][:count] for k in (*ROWS_KEYS, "x_f")}
+    x_ref, flags = row_reference(acc, damping)
+    tight = np.abs(np.einsum("bij,bj->bi", acc["G"], x_ref) - acc["g"]) <= (
+        1e-9 * np.linalg.norm(acc["G"], axis=2) * (acc["hi"] - acc["lo"]).max(1)[:, None])
+    res = dict(reference=dict(daqp_optimal=float(np.mean(flags == 1)), problems_with_active_row=float(tight.any(1).mean()),
+                              active_rows_mean=float(tight.sum(1).mean())),
+               accuracy={}, throughput=[])
+    x, info = f(*[jnp.asarray(acc[k]) for k in ROWS_KEYS])
+    res["accuracy"]["qpjax solve_lsq"] = dict(_summary(row_errors(acc, x, x_ref, damping)),
+                                              converged=float(np.mean(info.converged)))
+    for name, (kind, fp) in peer_fns.items():
+      xs = fp(*[acc[k] if kind == "loop" else jnp.asarray(acc[k]) for k in ROWS_KEYS])
+      res["accuracy"][name] = _summary(row_errors(acc, xs, x_ref, damping))
+    for B in sizes:
+      a = [jnp.asarray(P[k][:B]) for k in ROWS_KEYS]
+      ts, tc = _best(f, a, repeats)
+      it = np.asarray(f(*a)[1].iterations)
+      res["throughput"].append(dict(solver="qpjax solve_lsq", B=B, per_s=B / ts, compile_s=tc,
+                                    iters_mean=float(it.mean()), iters_max=int(it.max())))
+      for name, (kind, fp) in peer_fns.items():
+        if kind == "loop":
+          Bt = min(2000, B)
+          t = time.perf_counter(); fp(*[P[k][:Bt] for k in ROWS_KEYS]); ts = time.perf_counter() - t
+          res["throughput"].append(dict(solver=name, B=B, per_s=Bt / ts, compile_s=None, note=f"rate of {Bt} problems"))
+        elif B <= peer_max_batch:
+          ts, tc = _best(fp, a, max(1, repeats // 2))
+          res["throughput"].append(dict(solver=name, B=B, per_s=B / ts, compile_s=tc))
+    out[str(p)] = res
+  return out
+
+
+def rows_table(rows: dict, m: int, repeats: int) -> list[str]:
+  """Markdown lines of the rows section (`rows_benchmark`'s result)."""
+  md = []
+  for p, r in rows.items():
+    ref = r["reference"]
+    md += ["", f"Rows: n = 7, m = {m}, p = {p} rows G x <= g besides the box (mixed families, finite boxes, "
+           f"feasible by construction), damping {ROWS_DAMPING:g} ||A||_F^2 (unique optimum), float64. "
+           f"Reference: daqp, primal_tol 1e-12 (optimal on {100 * ref['daqp_optimal']:.1f} %); "
+           f"{100 * ref['problems_with_active_row']:.1f} % of the problems have a row active at the reference "
+           f"({ref['active_rows_mean']:.2f} on average). Errors: x = max|x - x_ref| / max(hi - lo), objective "
+           "= |f - f_ref| / max(f_ref, 1e-12 f(0)), violation = max(row distance (G_k x - g_k)^+ / ||G_k||, "
+           f"box) / max(hi - lo); ok = all three <= {ROWS_TOL:g}.", "",
+           "| solver | ok | x err p50 | x err max | obj err p50 | obj err max | violation p50 | violation max |",
+           "|---|---|---|---|---|---|---|---|"]
+    for k, a in r["accuracy"].items():
+      md.append(f"| {k} | {100 * a['ok']:.2f} % of {a['problems']} | {a['x_p50']:.1e} | {a['x_max']:.1e} | "
+                f"{a['objective_p50']:.1e} | {a['objective_max']:.1e} | {a['violation_p50']:.1e} | "
+                f"{a['violation_max']:.1e} |")
+    md += ["", f"Rows throughput, p = {p}, float64; best of {repeats} calls:", "",
+           "| solver | B | problems/s | iterations mean / max | compile s |", "|---|---|---|---|---|"]
+    for t in r["throughput"]:
+      its = f"{t['iters_mean']:.2f} / {t['iters_max']}" if "iters_mean" in t else t.get("note", "")
+      md.append(f"| {t['solver']} | {t['B']} | {t['per_s']:.3g} | {its} | "
+                f"{'' if t['compile_s'] is None else format(t['compile_s'], '.1f')} |")
+  return md
+
+
 PROG = "python -m experiments.bench_solver"
 _S = _cli.setting
 
@@ -262,6 +452,10 @@ class BenchSolverConfig:
   peer_max_batch: int = _S(16384, "largest batch timed for the jax peers (daqp loop: 2000 problems, rate)")
   stages: str = _S("default", "'default' (qpjax.solver.STAGES) or 'single' (no straggler compaction)",
                   choices=("default", "single"))
+  rows: tuple[int, ...] = _S((4, 16), "comma-separated row counts p of the rows section (solve_lsq against "
+                             "daqp / qpax; '' skips it)", sep=",", metavar="P1,P2")
+  rows_acc: int = _S(500, "rows section: accuracy problems per p")
+  rows_sizes: tuple[int, ...] = _S((1024,), "rows section: comma-separated batch sizes", sep=",", metavar="B1,B2")
   control_episodes: int = _S(64, "control-loop episodes (0: skip)")
   control_steps: int = _S(150, "control steps per control-loop episode")
   out: str = _S("results/bench_solver", "output folder (table.md, results.json)")
@@ -284,9 +478,13 @@ def parse_args(argv=None) -> BenchSolverConfig:
   """
   r = CLI.parse(argv)
   r.at_least(sizes=1, iters=1, m=1, acc_per_m=1, repeats=1, latency_reps=0, peer_max_batch=1, control_episodes=0,
-             control_steps=1)
+             control_steps=1, rows=1, rows_acc=1, rows_sizes=1)
   if not r.settings.sizes:
     raise QpjaxError(f"{r.where('sizes')}: no batch size given")
+  if max(r.settings.rows, default=0) > 16:
+    raise QpjaxError(f"{r.where('rows')} must be <= 16 (solve_lsq's problem size), got {r.settings.rows}")
+  if r.settings.rows and not r.settings.rows_sizes:
+    raise QpjaxError(f"{r.where('rows_sizes')}: no batch size given")
   return r.settings
 
 
@@ -410,6 +608,17 @@ def _main(argv=None) -> int:
           ts, tc = _best(fp, a, max(1, args.repeats // 2))
           results["throughput"].append(dict(solver=name, dtype=d, B=B, per_s=B / ts, compile_s=tc))
 
+  # 5. rows (box + G x <= g; the reference is daqp) -------------------------------
+  try:
+    import daqp  # noqa: F401
+  except ImportError:
+    if args.rows:
+      _cli.warn(PROG, "--rows: daqp (the reference) is not installed; the rows section is skipped")
+    args = dataclasses.replace(args, rows=())
+  if args.rows:
+    results["rows"] = rows_benchmark(args.rows, args.m, args.rows_acc, args.rows_sizes, args.repeats, args.seed,
+                                     peers=args.peers != "none", peer_max_batch=args.peer_max_batch)
+
   # 4. control loop -----------------------------------------------------------
   if args.control_episodes:
     results["control"] = control_loop(args.control_episodes, args.control_steps, args.seed)
@@ -446,6 +655,8 @@ def _main(argv=None) -> int:
          "| solver | ok | error p50 | p99 | max |", "|---|---|---|---|---|"]
   for k, a in results["accuracy"].items():
     md.append(f"| {k} | {100 * a['ok']:.2f} % | {a['p50']:.1e} | {a['p99']:.1e} | {a['max']:.1e} |")
+  if results.get("rows"):
+    md += rows_table(results["rows"], args.m, args.repeats)
   c = results["control"]
   if c:
     md += ["", f"Control loop: {c['episodes']} sweep episodes x {c['steps']} steps (IBVS, PA10, kinematic "

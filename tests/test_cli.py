@@ -221,6 +221,7 @@ def test_program_presets(tmp_path):
     ("render_episode", ["--every", "0"], ("--every must be >= 1",)),
     ("bench_envs", ["--kinds", "mjx"], ("--kinds", "'mjx'")),
     ("bench_solver", ["--sizes", "0"], ("--sizes must be >= 1",)),
+    ("bench_solver", ["--rows", "4,17"], ("--rows must be <= 16",)),
     ("paper_scenes", ["--samples", "0"], ("--samples must be >= 1",)),
     ("sweep", ["--episodes", "0"], ("--episodes must be >= 1",)),
     ("obstacles", ["--controllers", "wln@dist"], ("--controllers wln@dist", "need the QP controller")),
