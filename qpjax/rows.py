@@ -46,7 +46,8 @@ phase 1's zero curvature in x), and a proximal method of multipliers on the rows
 exactly). A phase stops when two consecutive iterations have been optimal for the same
 working set (no blocking constraint, no multiplier below -tol), i.e. after one proximal
 refinement. The iteration count is capped (static `iters` per phase); `lax.while_loop` stops
-as soon as the problem (under vmap: every problem of the batch) is converged.
+as soon as the problem is converged (a vmapped batch runs in stages, `_staged`, so that it
+pays about the mean iteration count rather than the slowest problem's).
 
 Variables are column-scaled (z = D x, D = diag ||W a_j||, as in `qpjax.solver`) and the rows
 are normalised to unit norm in z for the solve (the row scaling enters phase 1's objective
@@ -128,7 +129,9 @@ class LsqInfo(NamedTuple):
 
 class _Phase(NamedTuple):
   H: jax.Array  # (N, N)
-  grad: object  # y -> H y + c (a Python closure)
+  gA: object  # None: gradient H y (phase 1); else (m, N): gradient gA^T (gA y - gb) + gdamp y
+  gb: object  # (m,) or None
+  gdamp: object  # (N,) or None
   C: jax.Array  # (P, N) rows, unit norm or zero
   d: jax.Array  # (P,) right-hand side, +inf = off
   lo: jax.Array  # (N,)
@@ -138,6 +141,13 @@ class _Phase(NamedTuple):
   dtol: jax.Array  # () multiplier tolerance
   btol: jax.Array  # () relative blocking tolerance
   ptol: jax.Array  # () a step shorter than this is no step (no blocking test on rounding noise)
+
+
+def _grad(ph: _Phase, y):
+  """The phase's gradient at y (phase 2 from the residual, which rounds better)."""
+  if ph.gA is None:
+    return ph.H @ y
+  return ph.gA.T @ (ph.gA @ y - ph.gb) + ph.gdamp * y
 
 
 class _St(NamedTuple):
@@ -189,7 +199,7 @@ def _phase_step(ph: _Phase, s: _St) -> _St:
   N = s.y.shape[0]
   P = ph.C.shape[0]
   fixed = s.fl | s.fu
-  dy, nu, r = _kkt_step(ph.H, ph.grad(s.y), ph.mu, ph.C, ph.d, ph.lo, ph.hi, s.y, s.fl, s.fu,
+  dy, nu, r = _kkt_step(ph.H, _grad(ph, s.y), ph.mu, ph.C, ph.d, ph.lo, ph.hi, s.y, s.fl, s.fu,
                         s.act, s.nu, ph.mu)
   # ratio test over the rows off the working set and the free variables' bounds
   size = jnp.max(jnp.abs(dy))
@@ -232,13 +242,65 @@ def _phase_step(ph: _Phase, s: _St) -> _St:
   return _St(y, fl, fu, act, nu_o, lam_o, s.it + 1, opt, opt & s.opt)
 
 
+def _loop(ph: _Phase, s: _St, lim) -> _St:
+  """Iterate one problem until it is converged or has run `lim` iterations (in all)."""
+  return jax.lax.while_loop(lambda s: ~s.conv & (s.it < lim), lambda s: _phase_step(ph, s), s)
+
+
+# A vmapped batch (of at least _MIN_STAGED problems) runs each phase in two stages, as
+# `qpjax.solver.STAGES` does for the box solver: every problem up to FIRST iterations, then,
+# while any problem is left, up to a further ROUND iterations on a batch of 1/SHARE of the size
+# gathered from the problems not yet converged. Each problem takes the same steps as alone (the
+# loop only pauses it); the batch pays about the mean iteration count instead of the slowest
+# problem's (p = 16: mean 10 and 13 iterations per phase, the slowest 35), for one more
+# compiled loop per phase.
+FIRST, ROUND, SHARE = 8, 8, 8
+_MIN_STAGED = 256  # smaller batches run in one stage
+
+
+def _staged(ph: _Phase, s: _St, iters: int) -> _St:
+  """`_loop` to `iters` on a batch (batch-leading ph and s), in the two stages above."""
+  size = s.it.shape[0]
+  run = jax.vmap(_loop)
+  full = lambda k: jnp.full((size,), k, jnp.int32)
+  if size < _MIN_STAGED:
+    return run(ph, s, full(iters))
+  s = run(ph, s, full(min(iters, FIRST)))
+  cap = -(-size // SHARE)
+  todo = lambda s: ~s.conv & (s.it < iters)
+
+  def body(s):
+    idx = jnp.nonzero(todo(s), size=cap, fill_value=size)[0]
+    take = lambda v: jnp.take(v, idx, axis=0, mode="clip")
+    sub = jax.tree.map(take, s)
+    sub = run(jax.tree.map(take, ph), sub, jnp.minimum(sub.it + ROUND, iters))
+    return jax.tree.map(lambda v, u: v.at[idx].set(u, mode="drop"), s, sub)
+
+  return jax.lax.while_loop(lambda s: jnp.any(todo(s)), body, s)
+
+
+@functools.lru_cache(maxsize=None)
+def _runner(iters: int):
+  """`_loop` for one problem, with a vmap rule that runs a batch in stages (`_staged`)."""
+  f = jax.custom_batching.custom_vmap(lambda ph, s: _loop(ph, s, iters))
+
+  @f.def_vmap
+  def _rule(axis_size, in_batched, ph, s):
+    bcast = lambda a, bt: a if bt else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
+    ph, s = jax.tree.map(bcast, (ph, s), tuple(in_batched))
+    out = _staged(ph, s, iters)
+    return out, jax.tree.map(lambda _: True, out)
+
+  return f
+
+
 def _phase_run(ph: _Phase, y0, fl0, fu0, iters: int) -> _St:
   N = y0.shape[0]
   P = ph.C.shape[0]
   s = _St(y0, fl0, fu0, jnp.zeros((P,), bool), jnp.zeros((P,), y0.dtype),
           jnp.zeros((N,), y0.dtype), jnp.zeros((), jnp.int32), jnp.zeros((), bool),
           jnp.zeros((), bool))
-  return jax.lax.while_loop(lambda s: ~s.conv & (s.it < iters), lambda s: _phase_step(ph, s), s)
+  return _runner(iters)(ph, s)
 
 
 # ---------------------------------------------------------------------------
@@ -321,10 +383,9 @@ def _phase1(sc: _Scaled, mu, z0):
   y0 = jnp.concatenate([z0, s0])
   tol = _tols(dt)
   gscale = jnp.maximum(jnp.max(wts * s0), jnp.finfo(dt).tiny)
-  grad = lambda y: H @ y
   fin = lambda v: jnp.where(jnp.isfinite(v), jnp.abs(v), 0.0)
   ys = jnp.maximum(jnp.max(jnp.abs(y0)), jnp.max(jnp.maximum(fin(lo), fin(hi))))
-  return _Phase(H, grad, C, d, lo, hi, eq, mu, tol * gscale, tol, tol * ys), y0
+  return _Phase(H, None, None, None, C, d, lo, hi, eq, mu, tol * gscale, tol, tol * ys), y0
 
 
 def _phase2(sc: _Scaled, mu, gprime, zref):
@@ -337,9 +398,8 @@ def _phase2(sc: _Scaled, mu, gprime, zref):
   bn = jnp.sqrt(jnp.sum(p.b * p.b))
   sig = jnp.sqrt(jnp.maximum(jnp.trace(p.H), 1.0))
   gscale = jnp.maximum(sig * (sig * zs + bn), jnp.finfo(dt).tiny)
-  grad = lambda z: _task_grad(p, z, p.A @ z - p.b)
-  return _Phase(p.H, grad, sc.Gh, gprime, p.lo, p.hi, p.eq, mu, tol * gscale * n, tol,
-                tol * zs), gscale
+  return _Phase(p.H, p.A, p.b, p.damp, sc.Gh, gprime, p.lo, p.hi, p.eq, mu,
+                tol * gscale * n, tol, tol * zs), gscale
 
 
 class _Out(NamedTuple):
@@ -447,13 +507,13 @@ def _final(A, b, lo, hi, w, G, g, damping, o: _Out):
   n = p.lo.shape[0]
   ph1, _ = _phase1(sc, mu, p.lo)
   y1 = sg(o.y1)
-  dy, _, _ = _kkt_step(ph1.H, ph1.grad(y1), mu, ph1.C, ph1.d, ph1.lo, ph1.hi, y1, o.fl1, o.fu1,
+  dy, _, _ = _kkt_step(ph1.H, _grad(ph1, y1), mu, ph1.C, ph1.d, ph1.lo, ph1.hi, y1, o.fl1, o.fu1,
                        o.act1, sg(o.nu1), mu)
   s_hat = (y1 + dy)[n:]
   gprime = jnp.where(o.relaxed, sc.gh + s_hat, sc.gh)
   ph2, _ = _phase2(sc, mu, gprime, sg(o.z2))
   z2 = sg(o.z2)
-  dz, _, _ = _kkt_step(ph2.H, ph2.grad(z2), mu, ph2.C, ph2.d, ph2.lo, ph2.hi, z2, o.at_lo,
+  dz, _, _ = _kkt_step(ph2.H, _grad(ph2, z2), mu, ph2.C, ph2.d, ph2.lo, ph2.hi, z2, o.at_lo,
                        o.at_hi, o.act, sg(o.nu) * sc.rn, mu)
   x = (z2 + dz) / p.d
   return jnp.where(o.at_lo, lo, jnp.where(o.at_hi, hi, x))

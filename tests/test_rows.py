@@ -237,6 +237,32 @@ def test_random_certified():
   assert infeasible >= 60
 
 
+def test_staged_batch(monkeypatch):
+  """The staged batch path (`qpjax.rows._staged`: a first stage, then rounds on gathered
+  unconverged problems), forced with tiny stages (2 iterations, then rounds of 1 iteration on
+  at most 15 problems): the same optima as the single-stage batch, to rounding (objective and
+  row violation; x itself is not unique for the rank-deficient tasks, m < n, without damping)."""
+  from qpjax import rows
+  monkeypatch.setattr(rows, "_MIN_STAGED", 1)
+  monkeypatch.setattr(rows, "FIRST", 2)
+  monkeypatch.setattr(rows, "ROUND", 1)
+  monkeypatch.setattr(rows, "SHARE", 16)
+  probs, _ = _big_problems(5, B_BIG)
+  args = tuple(_stack([pad(pr, *BIG) for pr in probs])) + (np.zeros(B_BIG),)
+  x0, i0 = vsolve(*args)
+  x1, i1 = jax.jit(jax.vmap(_lsq))(*args)
+  assert bool(jnp.all(i0.converged)) and bool(jnp.all(i1.converged))
+  f0, f1 = np.asarray(i0.objective), np.asarray(i1.objective)
+  f_zero = np.array([0.5 * pr[1] @ pr[1] for pr in probs])
+  assert np.all(np.abs(f1 - f0) <= 1e-9 * (np.abs(f0) + 1e-3 * f_zero))
+  v0 = np.linalg.norm(np.asarray(i0.violation), axis=1)
+  v1 = np.linalg.norm(np.asarray(i1.violation), axis=1)
+  assert np.all(np.abs(v1 - v0) <= 1e-9 * (1.0 + v0))
+  assert np.all(np.asarray(x1) >= args[2]) and np.all(np.asarray(x1) <= args[3])
+  np.testing.assert_array_equal(np.asarray(i1.relaxed), np.asarray(i0.relaxed))
+  assert float(jnp.max(i1.residual)) <= 1e3 * max(float(jnp.max(i0.residual)), 1e-16)
+
+
 def test_daqp_peer():
   """Same feasible problems through daqp (dense dual active set, C): never better than us."""
   daqp = pytest.importorskip("daqp")
