@@ -141,6 +141,7 @@ class _Phase(NamedTuple):
   dtol: jax.Array  # () multiplier tolerance
   btol: jax.Array  # () relative blocking tolerance
   ptol: jax.Array  # () a step shorter than this is no step (no blocking test on rounding noise)
+  sw: object = None  # phase 1 only: (P,) slack weights (H's slack block is diag(sw)); see _kkt_step1
 
 
 def _grad(ph: _Phase, y):
@@ -194,19 +195,98 @@ def _kkt_step(H, g0, mu, C, d, lo, hi, y, fl, fu, act, nu0, delta):
   return dy, nu, r
 
 
+def _kkt_step1(ph: _Phase, y, fl, fu, act, nu0):
+  """`_kkt_step` for phase 1 (y = (z, s), H = diag(0, sw), rows C = [Cz, -I / rn2], slacks
+  never fixed) with the slacks eliminated: the same solution from an (n + P) system instead
+  of (n + 2P).
+
+  Row k's slack enters only its own equations, (sw_k + mu) ds_k - nu_k / rn2_k = -sw_k s_k and
+  row k's (C_k dy - mu nu_k = ...), so ds_k = (nu_k / rn2_k - sw_k s_k) / (sw_k + mu) exactly,
+  and the rows' equations become Cz_k dz - (1 / (rn2_k^2 (sw_k + mu)) + mu) nu_k = rhs_k -
+  sw_k s_k / (rn2_k (sw_k + mu)). What is left is quasi-definite in (dz, nu), z's block mu I
+  (phase 1 has no curvature in z), and is solved by the same pivoted LU."""
+  w = jnp.where
+  P = ph.sw.shape[0]
+  n = y.shape[0] - P
+  mu = ph.mu
+  dt = y.dtype
+  z, sl = y[:n], y[n:]
+  Cz = ph.C[:, :n]
+  ic = -ph.C[:, n:].diagonal()  # 1 / rn2 (the slack column of row k, negated)
+  a = ph.sw + mu
+  flz, fuz = fl[:n], fu[:n]
+  fixed = flz | fuz
+  zb = w(flz, ph.lo[:n], w(fuz, ph.hi[:n], z))
+  eyen = jnp.eye(n, dtype=dt)
+  eyeP = jnp.eye(P, dtype=dt)
+  K11 = w(fixed[:, None], eyen, mu * eyen)
+  K12 = w(fixed[:, None], 0.0, Cz.T)
+  K21 = w(act[:, None], Cz, 0.0)
+  K22 = w(act[:, None], -(ic * ic / a + mu) * eyeP, eyeP)
+  K = jnp.block([[K11, K12], [K21, K22]])
+  cy = Cz @ z - ic * sl
+  r1 = w(fixed, zb - z, 0.0)
+  r2 = w(act, w(act, ph.d, 0.0) - cy - mu * nu0 - ic * ph.sw * sl / a, 0.0)
+  sol = jnp.linalg.solve(K, jnp.concatenate([r1, r2]))
+  dz = w(fixed, zb - z, sol[:n])
+  nu = w(act, sol[n:], 0.0)
+  ds = (ic * nu - ph.sw * sl) / a
+  rz = mu * dz + Cz.T @ nu
+  rs = ph.sw * sl + a * ds - ic * nu
+  return jnp.concatenate([dz, ds]), nu, jnp.concatenate([rz, rs])
+
+
+def _kkt_step2(ph: _Phase, y, fl, fu, act, nu0):
+  """`_kkt_step` for phase 2 with the working rows gathered into S = min(P, N) slots: an
+  (N + S) system instead of (N + P). The working set is linearly independent (fixed
+  variables and rows together, `_phase_step`), so it holds at most N - #fixed <= N rows;
+  `_phase_step` lets no row join a full set of S slots."""
+  w = jnp.where
+  N = y.shape[0]
+  P = ph.C.shape[0]
+  S = min(P, N)
+  dt = y.dtype
+  fixed = fl | fu
+  yb = w(fl, ph.lo, w(fu, ph.hi, y))
+  idx = jnp.nonzero(act, size=S, fill_value=P)[0]  # the working rows in index order, then P
+  used = idx < P
+  Cw = w(used[:, None], jnp.take(ph.C, idx, axis=0, mode="clip"), 0.0)
+  dw = w(used, jnp.take(ph.d, idx, mode="clip"), 0.0)
+  nw0 = w(used, jnp.take(nu0, idx, mode="clip"), 0.0)
+  mu = ph.mu
+  eyeN = jnp.eye(N, dtype=dt)
+  eyeS = jnp.eye(S, dtype=dt)
+  K11 = w(fixed[:, None], eyeN, ph.H + mu * eyeN)
+  K12 = w(fixed[:, None], 0.0, Cw.T)
+  K22 = w(used[:, None], -mu * eyeS, eyeS)
+  K = jnp.block([[K11, K12], [Cw, K22]])
+  g0 = _grad(ph, y)
+  r1 = w(fixed, yb - y, -g0)
+  r2 = w(used, dw - Cw @ y - mu * nw0, 0.0)
+  sol = jnp.linalg.solve(K, jnp.concatenate([r1, r2]))
+  dy = w(fixed, yb - y, sol[:N])
+  nu = jnp.zeros((P,), dt).at[idx].set(w(used, sol[N:], 0.0), mode="drop")
+  r = g0 + ph.H @ dy + mu * dy + ph.C.T @ nu
+  return dy, nu, r
+
+
 def _phase_step(ph: _Phase, s: _St) -> _St:
   w = jnp.where
   N = s.y.shape[0]
   P = ph.C.shape[0]
   fixed = s.fl | s.fu
-  dy, nu, r = _kkt_step(ph.H, _grad(ph, s.y), ph.mu, ph.C, ph.d, ph.lo, ph.hi, s.y, s.fl, s.fu,
-                        s.act, s.nu, ph.mu)
+  if ph.sw is not None:
+    dy, nu, r = _kkt_step1(ph, s.y, s.fl, s.fu, s.act, s.nu)
+  else:
+    dy, nu, r = _kkt_step2(ph, s.y, s.fl, s.fu, s.act, s.nu)
   # ratio test over the rows off the working set and the free variables' bounds
   size = jnp.max(jnp.abs(dy))
   moves = size > ph.ptol
   Cd = ph.C @ dy
   slack = jnp.maximum(ph.d - ph.C @ s.y, 0.0)
   brow = moves & ~s.act & (Cd > ph.btol * size) & jnp.isfinite(ph.d)
+  if ph.sw is None:  # phase 2: the working rows have min(P, N) slots (_kkt_step2)
+    brow = brow & (jnp.sum(s.act) < min(P, N))
   arow = w(brow, slack / w(brow, Cd, 1.0), jnp.inf)
   free = ~fixed
   blo = moves & free & (dy < -ph.btol * size) & jnp.isfinite(ph.lo)
@@ -385,7 +465,7 @@ def _phase1(sc: _Scaled, mu, z0):
   gscale = jnp.maximum(jnp.max(wts * s0), jnp.finfo(dt).tiny)
   fin = lambda v: jnp.where(jnp.isfinite(v), jnp.abs(v), 0.0)
   ys = jnp.maximum(jnp.max(jnp.abs(y0)), jnp.max(jnp.maximum(fin(lo), fin(hi))))
-  return _Phase(H, None, None, None, C, d, lo, hi, eq, mu, tol * gscale, tol, tol * ys), y0
+  return _Phase(H, None, None, None, C, d, lo, hi, eq, mu, tol * gscale, tol, tol * ys, wts), y0
 
 
 def _phase2(sc: _Scaled, mu, gprime, zref):
