@@ -195,6 +195,15 @@ def _kkt_step(H, g0, mu, C, d, lo, hi, y, fl, fu, act, nu0, delta):
   return dy, nu, r
 
 
+def _lu_solve(K, r):
+  """K^-1 r by a partially pivoted LU of [K | r] (the pivots are K's: getrf on the N x (N + 1)
+  matrix picks them in K's columns and carries r along, L^-1 P r), then one back substitution:
+  `jnp.linalg.solve`'s factorisation without its permutation and forward substitution."""
+  N = K.shape[0]
+  lu = jax.lax.linalg.lu(jnp.concatenate([K, r[:, None]], axis=1))[0]
+  return jax.lax.linalg.triangular_solve(lu[:, :N], lu[:, N:], left_side=True, lower=False)[:, 0]
+
+
 def _kkt_step1(ph: _Phase, y, fl, fu, act, nu0):
   """`_kkt_step` for phase 1 (y = (z, s), H = diag(0, sw), rows C = [Cz, -I / rn2], slacks
   never fixed) with the slacks eliminated: the same solution from an (n + P) system instead
@@ -227,7 +236,7 @@ def _kkt_step1(ph: _Phase, y, fl, fu, act, nu0):
   cy = Cz @ z - ic * sl
   r1 = w(fixed, zb - z, 0.0)
   r2 = w(act, w(act, ph.d, 0.0) - cy - mu * nu0 - ic * ph.sw * sl / a, 0.0)
-  sol = jnp.linalg.solve(K, jnp.concatenate([r1, r2]))
+  sol = _lu_solve(K, jnp.concatenate([r1, r2]))
   dz = w(fixed, zb - z, sol[:n])
   nu = w(act, sol[n:], 0.0)
   ds = (ic * nu - ph.sw * sl) / a
@@ -263,7 +272,7 @@ def _kkt_step2(ph: _Phase, y, fl, fu, act, nu0):
   g0 = _grad(ph, y)
   r1 = w(fixed, yb - y, -g0)
   r2 = w(used, dw - Cw @ y - mu * nw0, 0.0)
-  sol = jnp.linalg.solve(K, jnp.concatenate([r1, r2]))
+  sol = _lu_solve(K, jnp.concatenate([r1, r2]))
   dy = w(fixed, yb - y, sol[:N])
   nu = jnp.zeros((P,), dt).at[idx].set(w(used, sol[N:], 0.0), mode="drop")
   r = g0 + ph.H @ dy + mu * dy + ph.C.T @ nu
