@@ -383,10 +383,11 @@ def _runner(iters: int):
   return f
 
 
-def _phase_run(ph: _Phase, y0, fl0, fu0, iters: int) -> _St:
+def _phase_run(ph: _Phase, y0, fl0, fu0, iters: int, act0=None) -> _St:
   N = y0.shape[0]
   P = ph.C.shape[0]
-  s = _St(y0, fl0, fu0, jnp.zeros((P,), bool), jnp.zeros((P,), y0.dtype),
+  act0 = jnp.zeros((P,), bool) if act0 is None else act0
+  s = _St(y0, fl0, fu0, act0, jnp.zeros((P,), y0.dtype),
           jnp.zeros((N,), y0.dtype), jnp.zeros((), jnp.int32), jnp.zeros((), bool),
           jnp.zeros((), bool))
   return _runner(iters)(ph, s)
@@ -552,7 +553,7 @@ def _solve_impl(A, b, lo, hi, w, G, g, damping, x0, iters1, iters2):
   z0 = jnp.clip(p.d * jnp.clip(x0, lo, hi), p.lo, p.hi)
   ph1, y0 = _phase1(sc, eps, z0)
   s1 = _phase_run(ph1, y0, jnp.concatenate([p.eq, jnp.zeros((P,), bool)]),
-                  jnp.zeros((n + P,), bool), iters1)
+                  jnp.zeros((n + P,), bool), iters1, act0=y0[n:] > 0)
   z1 = s1.y[:n]
   Gz1 = sc.Gh @ z1
   gprime = jnp.maximum(sc.gh, Gz1)
