@@ -8,7 +8,7 @@ Solves
 
 with :math:`\delta = \mathrm{damping}\,\|WA\|_F^2` (0 by default: the problem as posed), for
 small dense problems (n <= 12 variables, m <= 16 task rows, p <= 16 inequality rows; larger
-sizes work, at a cost that grows as (n + 2p)^3 per iteration).
+sizes work, at a cost that grows as (n + p)^3 per iteration).
 
 **Elastic rule (infeasible rows; the box always wins).** The box is hard. The rows are
 lexicographically second: the answer minimises f over the box points whose row violation
@@ -28,12 +28,15 @@ g = +inf are off (padding); a zero row with g >= 0 is always satisfied.
 the same step, one dense KKT solve per iteration:
 
 1. *Phase 1*, variables (x, s): min 1/2 ||s||^2 s.t. G x - s <= g, lo <= x <= hi, started
-   from the feasible point x = clip(x0, lo, hi), s = max(G x - g, 0). Its answer x_1 defines
+   from the feasible point x = clip(x0, lo, hi), s = max(G x - g, 0), with the rows violated
+   there (tight, s_k > 0) in the initial working set. Its answer x_1 defines
    the relaxed right-hand side g' = max(g, G x_1) = g + s* (x_1 is feasible for it).
 2. *Phase 2*, variables x: min f(x) s.t. G x <= g', lo <= x <= hi, started from x_1.
 
 Each iteration solves the equality-constrained problem of the working set (variables fixed at
-a bound, rows held at equality) by a masked KKT system (LU), steps to it or to the first
+a bound, rows held at equality) by a masked KKT system (pivoted LU of [K | r]; phase 1 with
+the slacks eliminated in closed form, n + p unknowns, `_kkt_step1`; phase 2 with the working
+rows gathered into min(p, n) slots, `_kkt_step2`), steps to it or to the first
 blocking constraint (which joins the working set), and at the working set's minimiser drops
 the most negative multiplier. The working set stays linearly independent (a row blocks only
 if the step, which lies in the null space of the working set, moves towards it; a step below
