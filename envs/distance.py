@@ -56,7 +56,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from envs import robots
+from envs import multibody, robots
 from qpjax.errors import QpjaxError
 
 # The obstacle scene (world frame [m]): name -> (centre, half sizes) of axis-aligned boxes.
@@ -209,7 +209,7 @@ def distance_geometry(m: mujoco.MjModel, obstacles=OBSTACLES, links=None, self_p
     if m.geom_bodyid[a] == m.geom_bodyid[b]:
       raise QpjaxError(f"distance_geometry: self pair ({a}, {b}) is on one body")
   col = lambda rows, k, shape, dt=float: (np.array([r[k] for r in rows], dt) if rows else np.zeros(shape, dt))
-  anc = np.array([robots._ancestral_mask(m, b) for b in range(m.nbody)])
+  anc = multibody.body_masks(m)
   return Geometry(
       link_geom=np.array(lg, int), link_body=np.array([m.geom_bodyid[g] for g in lg], int),
       link_a=np.array([s[0] for s in seg]).reshape(-1, 3), link_b=np.array([s[1] for s in seg]).reshape(-1, 3),

@@ -1,4 +1,4 @@
-"""Joint-space dynamics terms of a `Robot` with MJX (jittable, vmappable): M(q), c(q, qd), servo lags.
+"""Joint-space dynamics terms of a `Robot` (`envs.multibody`, equal to MJX; jittable, vmappable): M(q), c(q, qd), servo lags.
 
     M(q) qdd + c(q, qd) = tau_actuator,     c = qfrc_bias - qfrc_passive
 
@@ -20,24 +20,18 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
+from envs import multibody
 from envs.robots import Robot, with_payload
 
 
 def mass_and_bias(robot: Robot, q: jax.Array, qd: jax.Array | None = None, model: mjx.Model | None = None):
-  """(M (n, n), c (n,)) at (q, qd) (qd defaults to 0). `model` overrides the robot's MJX model
-  (e.g. `envs.robots.with_payload(robot, mass)`)."""
+  """(M (n, n), c (n,)) at (q, qd) (qd defaults to 0), c = qfrc_bias - qfrc_passive (`envs.multibody`).
+  `model` overrides the robot's MJX model (e.g. `envs.robots.with_payload(robot, mass)`)."""
   m = robot.mjx_model if model is None else model
   q = jnp.asarray(q, m.body_mass.dtype)
   qd = jnp.zeros_like(q) if qd is None else jnp.asarray(qd, q.dtype)
-  d = mjx.make_data(m).replace(qpos=q, qvel=qd)
-  d = mjx.kinematics(m, d)
-  d = mjx.com_pos(m, d)
-  d = mjx.crb(m, d)
-  d = mjx.com_vel(m, d)
-  d = mjx.passive(m, d)
-  d = mjx.rne(m, d)
-  M = mjx.full_m(m, d)
-  return M, d.qfrc_bias - d.qfrc_passive
+  bias, gravcomp = multibody.bias(m, q, qd)
+  return multibody.mass_matrix(m, q), bias - multibody.passive(m, qd, gravcomp)
 
 
 def servo_gains(robot: Robot) -> np.ndarray:
@@ -67,12 +61,7 @@ def servo_gains(robot: Robot) -> np.ndarray:
 def mass_matrix(robot: Robot, q: jax.Array, model: mjx.Model | None = None) -> jax.Array:
   """M(q) (n, n), armature included; `model` overrides the robot's MJX model (e.g. a payload)."""
   m = robot.mjx_model if model is None else model
-  q = jnp.asarray(q, m.body_mass.dtype)
-  d = mjx.make_data(m).replace(qpos=q)
-  d = mjx.kinematics(m, d)
-  d = mjx.com_pos(m, d)
-  d = mjx.crb(m, d)
-  return mjx.full_m(m, d)
+  return multibody.mass_matrix(m, jnp.asarray(q, m.body_mass.dtype))
 
 
 def servo_lag_matrix(robot: Robot, q: jax.Array, payload=0.0, payload_offset: float = 0.0) -> jax.Array:
@@ -127,13 +116,13 @@ def identify_lag(robot: Robot, q: jax.Array, payload=0.0, *, step: float = 0.01,
 
   def one(j):
     u = jnp.where(jnp.arange(n) == j, step, 0.0).astype(q.dtype)
-    d = mjx.make_data(m).replace(qpos=q, ctrl=u)
 
-    def body(d, _):
-      d = mjx.step(m, d)
-      return d, d.qvel[j]
+    def body(c, _):
+      qpos, qvel = c
+      s = multibody.step(m, qpos, qvel, u)
+      return (s.qpos, s.qvel), s.qvel[j]
 
-    _, v = jax.lax.scan(body, d, None, length=steps)
+    _, v = jax.lax.scan(body, (q, jnp.zeros_like(q)), None, length=steps)
     v = jnp.concatenate([jnp.zeros(1, v.dtype), v[:-1]])  # the velocity during each physics step
     return dt * jnp.sum(1.0 - v / step)
 

@@ -12,13 +12,14 @@ Three plants behind one interface, `Plant(init, step)`:
   first-order velocity servo that saturates at the TRUE accelerations,
   qdd = clip((u - qd) / tau, a_min, a_max), integrated exactly over the period with the command u held;
   joints are not stopped; crossings (the extreme position inside the period) are recorded.
-* `dynamic_plant(robot, n_substeps)` -- `mjx.step` of the MJCF with its velocity servos and torque limits,
+* `dynamic_plant(robot, n_substeps)` -- the MJCF's physics step (`envs.multibody.step`, equal to `mjx.step`
+  for this class of models) with its velocity servos and torque limits,
   `n_substeps` physics steps per control period (physics timestep h / n_substeps), joints unlimited in the
   simulator, contacts off, an optional payload at the flange (`envs.robots.with_payload`, traced). Joints
   are not stopped; crossings of the true limits are recorded at every physics substep (the worst excursion
   inside the period), and so is torque saturation. Differentiable in forward and reverse mode.
 
-Both are pure functions of pytrees; batching by `jax.vmap`.
+All are pure functions of pytrees; batching by `jax.vmap`.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
+from envs import multibody
 from envs.robots import Robot, with_payload
 from qpjax.errors import QpjaxError
 from qpjax.limits import JointLimits
@@ -59,7 +61,7 @@ class PlantState(NamedTuple):
   Attributes:
     q: (n,) joint positions [rad].
     qd: (n,) realised joint velocities at the end of the last period [rad/s].
-    data: the `mjx.Data` of the dynamic plant, None for the kinematic plant.
+    data: the dynamic plant's last physics step (`envs.multibody.StepData`), None for the other plants.
   """
 
   q: jax.Array
@@ -229,41 +231,50 @@ def substeps_for(robot: Robot, h) -> int:
   return max(1, math.ceil(float(h) / robot.timestep - 1e-9))
 
 
-def dynamic_period(model: mjx.Model, data: mjx.Data, qd_cmd: jax.Array, h, *, n_substeps: int,
+def dynamic_period(model: mjx.Model, data: multibody.StepData, qd_cmd: jax.Array, h, *, n_substeps: int,
                    torque_limits: jax.Array | None = None):
-  """Advance the MJX model by one control period h [s] in `n_substeps` (static) equal physics steps.
+  """Advance the model by one control period h [s] in `n_substeps` (static) equal physics steps.
 
   The velocity servos receive ctrl = qd_cmd [rad/s] (held over the period). Differentiable (scan of
-  mjx.step; no constraints: joints unlimited, contacts off).
+  `envs.multibody.step`; no constraints: joints unlimited, contacts off).
 
   Returns:
-    (data, q_top (n,), q_bottom (n,), saturated (n,)): the data at the end of the period, the largest and
-    smallest joint positions over its physics substeps (and its start), and whether the total actuator
-    torque |qfrc_actuator| reached `torque_limits` in some substep (all False without limits).
+    (data, q_top (n,), q_bottom (n,), saturated (n,)): the `StepData` of the period's last physics step,
+    the largest and smallest joint positions over its physics substeps (and its start), and whether the
+    total actuator torque |qfrc_actuator| reached `torque_limits` in some substep (all False without limits).
   """
   model = model.replace(opt=model.opt.replace(timestep=jnp.asarray(h, model.opt.timestep.dtype) / n_substeps))
-  data = data.replace(ctrl=jnp.asarray(qd_cmd, data.ctrl.dtype))
+  u = jnp.asarray(qd_cmd, data.qpos.dtype)
   tl = None if torque_limits is None else jnp.asarray(torque_limits, data.qpos.dtype)
 
   def body(c, _):
     d, top, bottom, sat = c
-    d = mjx.step(model, d)
-    if tl is not None:  # the force mjx.step applied, computed at the substep's start
+    d = multibody.step(model, d.qpos, d.qvel, u)
+    if tl is not None:  # the force the step applied, computed at the substep's start
       sat = sat | torque_saturated(d.qfrc_actuator, tl)
     return (d, jnp.maximum(top, d.qpos), jnp.minimum(bottom, d.qpos), sat), None
 
-  c0 = (data, data.qpos, data.qpos, jnp.zeros(data.qpos.shape, bool))
+  c0 = (data._replace(ctrl=u), data.qpos, data.qpos, jnp.zeros(data.qpos.shape, bool))
   (data, top, bottom, sat), _ = jax.lax.scan(body, c0, None, length=n_substeps)
   return data, top, bottom, sat
 
 
-def dynamic_step(model: mjx.Model, data: mjx.Data, qd_cmd: jax.Array, h, *, n_substeps: int) -> mjx.Data:
-  """`dynamic_period` without the extremes: the `mjx.Data` after one control period."""
+def initial_data(q0: jax.Array, qd0: jax.Array | None = None) -> multibody.StepData:
+  """The dynamic plant's data at rest-or-moving start (q0, qd0): no control, acceleration or torque yet."""
+  qd0 = jnp.zeros_like(q0) if qd0 is None else jnp.asarray(qd0, q0.dtype)
+  z = jnp.zeros_like(q0)
+  return multibody.StepData(qpos=q0, qvel=qd0, ctrl=z, qacc=z, qfrc_actuator=z)
+
+
+def dynamic_step(model: mjx.Model, data: multibody.StepData, qd_cmd: jax.Array, h, *,
+                 n_substeps: int) -> multibody.StepData:
+  """`dynamic_period` without the extremes: the `StepData` after one control period."""
   return dynamic_period(model, data, qd_cmd, h, n_substeps=n_substeps)[0]
 
 
 def dynamic_plant(robot: Robot, n_substeps: int = 5, payload_offset: float = 0.0) -> Plant:
-  """The MJX dynamic plant (SPEC section 7) as a `Plant`.
+  """The dynamic plant (SPEC section 7) as a `Plant`: the MJCF's physics (`envs.multibody.step`, checked
+  against `mjx.step`), `n_substeps` steps per control period.
 
   Args:
     robot: the robot (its MJCF must have one velocity-servo actuator per joint, in joint order).
@@ -276,6 +287,10 @@ def dynamic_plant(robot: Robot, n_substeps: int = 5, payload_offset: float = 0.0
   if robot.mj_model.nu != robot.n:
     raise QpjaxError(f"robot {robot.name!r}: dynamic plant needs one actuator per joint, got nu = "
                      f"{robot.mj_model.nu}")
+  try:
+    multibody.check_model(robot.mj_model, dynamics=True)
+  except QpjaxError as e:
+    raise QpjaxError(f"robot {robot.name!r}: dynamic plant: {e}") from None
   n_substeps = int(n_substeps)
 
   def init(q0, params: PlantParams, qd0=None) -> PlantState:
@@ -283,8 +298,7 @@ def dynamic_plant(robot: Robot, n_substeps: int = 5, payload_offset: float = 0.0
     m = robot.mjx_model
     q0 = jnp.asarray(q0, m.body_mass.dtype)
     qd0 = jnp.zeros_like(q0) if qd0 is None else jnp.asarray(qd0, q0.dtype)
-    d = mjx.make_data(m).replace(qpos=q0, qvel=qd0)
-    return PlantState(q=q0, qd=qd0, data=d)
+    return PlantState(q=q0, qd=qd0, data=initial_data(q0, qd0))
 
   def step(state: PlantState, qd_cmd, h, params: PlantParams):
     m = with_payload(robot, params.payload, payload_offset)

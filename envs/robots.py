@@ -17,7 +17,7 @@ PA10-7C (geometry A, docs/pa10.md sections 3-5 and 9):
     below what the torque estimates allow with a 10 kg payload at full reach), symmetric;
   * torques [N m]: 265, 265, 100, 100, 18, 18, 18 -- *estimates* (section 5, motor-side values x 50).
 
-This module imports no other `envs` module. `load_robot` and `register_robot` (the catalog's) are kept here
+This module imports no other `envs` module but `envs.multibody` (the kinematics). `load_robot` and `register_robot` (the catalog's) are kept here
 as lazy aliases of `envs.catalog.load_robot` / `envs.catalog.register_robot` for older callers.
 """
 
@@ -34,6 +34,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from envs import multibody
+from envs.multibody import Frames, ancestral_mask, point_jacobian
 from qpjax.errors import QpjaxError
 from qpjax.limits import JointLimits
 
@@ -95,20 +97,6 @@ class Robot:
     return float(self.mj_model.opt.timestep)
 
 
-class Frames(NamedTuple):
-  """Every body's and joint's world frame at q (`frames`; MJX kinematics, world frame, m).
-
-  Attributes:
-    xpos: (nbody, 3) body origins; xmat: (nbody, 3, 3) body rotations (world <- body).
-    xaxis: (njnt, 3) joint axes; xanchor: (njnt, 3) joint anchors.
-  """
-
-  xpos: jax.Array
-  xmat: jax.Array
-  xaxis: jax.Array
-  xanchor: jax.Array
-
-
 class Kinematics(NamedTuple):
   """Output of `kinematics` (world frame, units m and rad).
 
@@ -156,11 +144,13 @@ def robot_from_model(
     camera: name of the eye-in-hand camera, or None.
 
   Raises:
-    QpjaxError: unknown site/camera, non-hinge joints, or limits of the wrong shape.
+    QpjaxError: unknown site/camera, joints other than one hinge per body, or limits of the wrong shape.
   """
   m = mj_model
-  if np.any(m.jnt_type != mujoco.mjtJoint.mjJNT_HINGE) or m.nq != m.nv:
-    raise QpjaxError(f"robot {name!r}: only hinge joints are supported")
+  try:
+    multibody.check_model(m)
+  except QpjaxError as e:
+    raise QpjaxError(f"robot {name!r}: {e}") from None
   sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, flange_site)
   if sid < 0:
     raise QpjaxError(f"robot {name!r}: no site named {flange_site!r}")
@@ -219,22 +209,9 @@ def __getattr__(name: str):
 
 
 def frames(robot: Robot, q: jax.Array) -> Frames:
-  """Every body's and joint's world frame at joint positions q (n,) (`mjx.kinematics`; jittable)."""
-  m = robot.mjx_model
-  d = mjx.kinematics(m, mjx.make_data(m).replace(qpos=jnp.asarray(q, dtype=m.body_mass.dtype)))
-  return Frames(xpos=d.xpos, xmat=d.xmat, xaxis=d.xaxis, xanchor=d.xanchor)
-
-
-def point_jacobian(fr: Frames, mask, p: jax.Array) -> jax.Array:
-  r"""Translational Jacobians of world points p (..., 3) fixed to bodies moved by the joints in mask (..., n)
-  (1.0 for the joints ancestral to the point's body, else 0.0): (..., 3, n) with, for hinges,
-
-  .. math:: J[:, j] = \text{mask}_j\, a_j \times (p - o_j)
-
-  (a_j the joint's axis, o_j its anchor, both from ``fr``)."""
-  p = jnp.asarray(p)
-  jl = jnp.cross(fr.xaxis, p[..., None, :] - fr.xanchor)  # (..., n, 3)
-  return jnp.swapaxes(jl * jnp.asarray(mask, jl.dtype)[..., :, None], -1, -2)
+  """Every body's and joint's world frame at joint positions q (n,) (`envs.multibody.frames`, equal to
+  `mjx.kinematics`; jittable)."""
+  return multibody.frames(robot.mjx_model, q)
 
 
 def kinematics(robot: Robot, q: jax.Array) -> Kinematics:
@@ -245,7 +222,7 @@ def kinematics(robot: Robot, q: jax.Array) -> Kinematics:
     q: (n,) joint positions [rad].
 
   Returns:
-    `Kinematics` (world frame), with the `Frames` it was built from. The Jacobian is built from MJX's joint
+    `Kinematics` (world frame), with the `Frames` it was built from. The Jacobian is built from the joint
     anchors and axes: J[:3, i] = axis_i x (p - anchor_i) (`point_jacobian`), J[3:, i] = axis_i (all joints are
     hinges of one serial chain ancestral to the flange; joints not ancestral to the flange body get zero
     columns).
@@ -255,22 +232,12 @@ def kinematics(robot: Robot, q: jax.Array) -> Kinematics:
   xpos, xmat = fr.xpos[b], fr.xmat[b]
   pos = xpos + xmat @ jnp.asarray(robot.site_pos_local)
   rot = xmat @ jnp.asarray(robot.site_rot_local)
-  ancestral = jnp.asarray(_ancestral_mask(robot.mj_model, b))
+  ancestral = jnp.asarray(ancestral_mask(robot.mj_model, b))
   jac = jnp.concatenate([point_jacobian(fr, ancestral, pos), fr.xaxis.T * ancestral[None, :]], axis=0)
   cb = robot.cam_body
   cam_pos = fr.xpos[cb] + fr.xmat[cb] @ jnp.asarray(robot.cam_pos_local)
   cam_rot = fr.xmat[cb] @ jnp.asarray(robot.cam_rot_local)
   return Kinematics(pos=pos, rot=rot, jac=jac, cam_pos=cam_pos, cam_rot=cam_rot, frames=fr)
-
-
-def _ancestral_mask(m: mujoco.MjModel, body: int) -> np.ndarray:
-  """(njnt,) 1.0 where the joint's body is `body` or one of its ancestors (static)."""
-  anc = set()
-  b = body
-  while b > 0:
-    anc.add(b)
-    b = int(m.body_parentid[b])
-  return np.array([1.0 if int(m.jnt_bodyid[j]) in anc else 0.0 for j in range(m.njnt)])
 
 
 def with_payload(robot: Robot, mass: jax.Array, offset: jax.Array | float = 0.0) -> mjx.Model:

@@ -13,9 +13,9 @@ What is tuned (a flat parameter vector ``theta``, layout `Layout`), per joint j:
 
 Everything enters the runner through its hooks (`envs.runner.run_episode`): a ``limits_model`` sets the
 acceleration box at every period, a ``servo_model`` passes ``decel``, ``lag``, ``qd_meas`` and ``drift`` to
-`qpjax.qp_control`. The plant is the torque-limited MJX dynamic plant (`lean_dynamic_plant`: the same physics
-as `envs.plants.dynamic_plant`, carrying only (qpos, qvel, ctrl, qacc) between periods so that reverse mode
-stores little per period).
+`qpjax.qp_control`. The plant is the torque-limited dynamic plant (`lean_dynamic_plant`: the period of
+`envs.plants.dynamic_plant` with a smooth crossing for training and `jax.checkpoint` per period, so that
+reverse mode stores little per period).
 
 Objective and constraints (per batch of episodes; `batch_terms`):
 
@@ -195,69 +195,34 @@ def named(theta, layout: Layout = LAYOUT) -> dict:
 
 
 # ------------------------------------------------------------------------------------------------- plant
-class LeanData(NamedTuple):
-  """What the lean dynamic plant carries between periods (each (n,)): qpos, qvel, ctrl (the last command)
-  and qacc (the last physics step's acceleration; the disturbance observer reads qvel, ctrl and qacc)."""
-
-  qpos: jax.Array
-  qvel: jax.Array
-  ctrl: jax.Array
-  qacc: jax.Array
-
-
 def lean_dynamic_plant(robot, n_substeps: int, soft=0.0, remat: bool = False):
-  """The MJX dynamic plant of `envs.plants.dynamic_plant` (same physics: `envs.plants.dynamic_period`, the
-  payload of `envs.robots.with_payload`), carrying only `LeanData` between periods (a fresh `mjx.Data` is
-  rebuilt from qpos / qvel at each period: no field of the full data carries information across periods for
-  this model: no constraints, no activations), so reverse mode saves ~30 numbers per period and episode.
+  """The dynamic plant of `envs.plants.dynamic_plant` (the same period, `envs.plants.dynamic_period`, and
+  payload, `envs.robots.with_payload`) with a smooth crossing for training and optional rematerialisation.
 
   ``soft`` (traced) [rad] > 0 reports the crossing as s softplus(x / s) of the signed excursion x past the
   true limit (a smooth crossing with gradients just before the limit); 0 the crossing max(x, 0) itself.
-  ``remat`` wraps the period in `jax.checkpoint`.
+  ``remat`` wraps the period in `jax.checkpoint` (reverse mode then stores only the `StepData` of each
+  period and episode, five (n,) vectors).
   """
-  from mujoco import mjx
-
   from envs import plants
   from envs.robots import with_payload
 
   n_substeps = int(n_substeps)
   if n_substeps < 1:
     raise ValueError(f"n_substeps must be >= 1, got {n_substeps!r}")
-
-  def init(q0, params, qd0=None):
-    del params
-    q0 = jnp.asarray(q0, robot.mjx_model.body_mass.dtype)
-    qd0 = jnp.zeros_like(q0) if qd0 is None else jnp.asarray(qd0, q0.dtype)
-    z = jnp.zeros_like(q0)
-    return plants.PlantState(q=q0, qd=qd0, data=LeanData(q0, qd0, z, z))
-
-  d_empty = mjx.make_data(robot.mjx_model)
+  base = plants.dynamic_plant(robot, n_substeps)
   tau_max = robot.torque_limits
 
-  def period(data: LeanData, qd_cmd, h, params, soft):
-    # = envs.plants.dynamic_period on (qpos, qvel): the substep scan carries only positions, velocities,
-    # the last acceleration and the extremes, all derived from the (batched, differentiated) state, so
-    # that vmap and linearize trace its body once instead of iterating to a fixed point
+  def period(data, qd_cmd, h, params, soft):
     m = with_payload(robot, params.payload)
-    m = m.replace(opt=m.opt.replace(timestep=jnp.asarray(h, m.opt.timestep.dtype) / n_substeps))
-    u = jnp.asarray(qd_cmd, data.qpos.dtype)
-    tl = jnp.asarray(tau_max, data.qpos.dtype)
-
-    def body(c, _):
-      qpos, qvel, _, top, bottom, sat = c
-      d = mjx.step(m, d_empty.replace(qpos=qpos, qvel=qvel, ctrl=u))
-      sat = sat | plants.torque_saturated(d.qfrc_actuator, tl)
-      return (d.qpos, d.qvel, d.qacc, jnp.maximum(top, d.qpos), jnp.minimum(bottom, d.qpos), sat), None
-
-    q0, v0 = data.qpos, data.qvel
-    c0 = (q0, v0, 0.0 * v0, q0, q0, q0 != q0)
-    (qpos, qvel, qacc, top, bottom, sat), _ = jax.lax.scan(body, c0, None, length=n_substeps)
+    data, top, bottom, sat = plants.dynamic_period(m, data, qd_cmd, h, n_substeps=n_substeps,
+                                                   torque_limits=tau_max)
     lim = params.limits
     x = jnp.maximum(top - lim.q_max, lim.q_min - bottom)
     hard = jnp.maximum(x, 0.0)
     s = jnp.where(soft > 0, soft, 1.0).astype(x.dtype)
     crossing = jnp.where(soft > 0, s * jax.nn.softplus(x / s), hard)
-    return LeanData(qpos, qvel, u, qacc), crossing, hard > 0, sat
+    return data, crossing, hard > 0, sat
 
   period_fn = jax.checkpoint(period) if remat else period
 
@@ -266,7 +231,7 @@ def lean_dynamic_plant(robot, n_substeps: int, soft=0.0, remat: bool = False):
     ev = plants.PlantEvents(hit=hit, crossing=crossing, qd_exec=(data.qpos - state.q) / h, saturated=sat)
     return plants.PlantState(q=data.qpos, qd=data.qvel, data=data), ev
 
-  return plants.Plant(init=init, step=step, name=f"dynamic-lean-{n_substeps}")
+  return plants.Plant(init=base.init, step=step, name=f"dynamic-lean-{n_substeps}")
 
 
 # -------------------------------------------------------------------------------------------- objective
