@@ -1,14 +1,17 @@
 """Environment throughput: env-steps/s of the batched IBVS runner with the QP controller vs bare MJX.
 
+The runner's physics and kinematics are `envs.multibody` (closed form, equal to MJX for hinge trees); the
+bare-MJX rows measure MJX's general pipeline on the same robot.
+
     python -m experiments.bench_envs                         # CPU-sized defaults
     python -m experiments.bench_envs --sizes 1024,4096,16384,65536 --steps 100   # a GPU
 
 For every batch size B of --sizes, side by side in one run (same robot, same dtype, same device):
 
 * ``runner-qp-kinematic``: `envs.runner.make_runner(scene, qpjax.qp_control, plant=kinematic_plant("ramp"))`,
-  one env step = observe (MJX kinematics + Jacobian + projection) + IBVS task + QP solve + plant;
+  one env step = observe (`envs.multibody` kinematics + Jacobian + projection) + IBVS task + QP solve + plant;
 * ``runner-qp-dynamic``: the same with `envs.plants.dynamic_plant(robot, --substeps)` (h = --substeps x the
-  MJCF timestep; one env step = --substeps mjx.step calls);
+  MJCF timestep; one env step = --substeps `envs.multibody.step` calls, the physics of mjx.step);
 * ``mjx-kinematics+jac``: bare `mjx.kinematics` + `mjx.com_pos` + `mjx.jac` at the flange, vmapped over B and
   scanned over T (each step's q depends on the previous Jacobian so nothing is hoisted);
 * ``mjx-step``: bare `mjx.step` (velocity-servo ctrl, contacts off) vmapped over B, scanned over T x --substeps;
@@ -192,9 +195,10 @@ def table(rows, info, args) -> str:
     lines += ["", "physics steps/s (mjx.step calls x B per second): " + "; ".join(
         f"{r['kind']} B={r['B']}: {r['physics_steps_per_s']:.3g}" for r in phys)]
   lines += ["", "Reading: runner-qp-dynamic / mjx-step is the cost of observation + IBVS task + QP on top of the "
-            "physics (the dynamic runner runs --substeps mjx.step per env step, as mjx-step does). "
+            "physics (the dynamic runner runs --substeps physics steps per env step, as mjx-step does, but "
+            "with envs.multibody.step, the same physics in closed form). "
             "mjx-kinematics+jac is MJX's generic path (mjx.kinematics + mjx.com_pos + mjx.jac on a fresh "
-            "mjx.Data each step); the runner's observe uses mjx.kinematics alone and builds the hinge "
+            "mjx.Data each step); the runner's observe uses envs.multibody.frames and builds the hinge "
             "Jacobian from xaxis / xanchor (envs.robots.kinematics), so it can be faster than that baseline. "
             "On a shared CPU the numbers vary by 2x between runs (load average above).", ""]
   return "\n".join(lines)

@@ -245,7 +245,7 @@ class TuneConfig:
   bound: str = "lag"        # "lag": the lag-aware bound (servo model); "paper": the paper's bound
   box: str = "est"          # "est": the tuned a_max box; "torque": the torque-feasible box (qp@torque)
   alpha: float = 1 / 128    # fraction of the batch in the top-k mean of c_worst
-  remat: bool = True        # jax.checkpoint around period, controller and models
+  remat: bool = True        # jax.checkpoint around the plant period and the models (not the controller)
   fast_compile: bool = True
 
   def __post_init__(self):
@@ -364,7 +364,11 @@ def make_episode_fn(scene, cfg: TuneConfig, layout: Layout = LAYOUT):
   robot = scene.robot
   ck = jax.checkpoint if cfg.remat else (lambda f: f)
   limits_fn, servo_fn = controller_models(robot, cfg, layout)
-  ctrl_ck = ck(lambda lim, q, qd_prev, A, b, h, kw: qp_control(lim, q, qd_prev, A, b, h, **kw))
+  # the controller is never rematerialised: its gradient is that of the solver's final face, and a
+  # recomputation in the backward pass (another XLA program, other rounding) can flip a decision at a near
+  # tie and differentiate a different face (measured: 0.3 % between reverse and forward mode on the
+  # near-limit episodes of tests/test_tune.py). Its residuals are small (n x n per period).
+  ctrl_ck = lambda lim, q, qd_prev, A, b, h, kw: qp_control(lim, q, qd_prev, A, b, h, **kw)
   limits_ck = ck(limits_fn)
   servo_ck = ck(servo_fn)
 
@@ -790,7 +794,7 @@ class TuneCLIConfig:
   float32: bool = _S(False, "single precision (default float64)")
   fast_compile: str = _S("auto", "XLA fast-compile options (auto: on for the CPU, off on GPU)",
                          choices=("auto", "on", "off"))
-  remat: bool = _S(True, "jax.checkpoint around the period, controller and models (--no-remat: none, reverse "
+  remat: bool = _S(True, "jax.checkpoint around the plant period and the models (--no-remat: none, reverse "
                    "mode stores every period)")
   budget_s: float | None = _S(None, "wall-time budget [s] from the start (compile included) for training and "
                               "searches; the held-out evaluation runs after it")

@@ -80,9 +80,10 @@ def _envs_imports(module: str) -> set[str]:
 
 
 def test_layering():
-  """robots <- arms, ibvs <- catalog: no module-level import runs back up (the old circle robots -> arms ->
-  ibvs -> robots went through a registry filled at import)."""
-  assert _envs_imports("robots") == set()
+  """multibody <- robots <- arms, ibvs <- catalog: no module-level import runs back up (the old circle robots ->
+  arms -> ibvs -> robots went through a registry filled at import)."""
+  assert _envs_imports("multibody") == set()
+  assert _envs_imports("robots") == {"multibody"}
   assert _envs_imports("arms") == {"robots"}
   assert _envs_imports("ibvs") == {"robots"}
   assert _envs_imports("catalog") == {"arms", "ibvs", "robots"}

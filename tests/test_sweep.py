@@ -178,7 +178,8 @@ def test_sharded_4_devices_equals_1(full_run, sharded_run):
   """Chunks of 3 on 4 forced host devices (padded to 4, sharded) give the same per-episode results.
 
   Integer and boolean metrics (success, crossings, hits, fallbacks) are identical; floats agree to rounding
-  amplified by the closed loop (1e-5 relative). They are not bit-identical since the solver works in staged
+  amplified by the closed loop (1e-4 relative; measured 1.1e-5 on one episode's mean line deviation with the
+  envs.multibody kinematics, 3e-7 before with MJX's). They are not bit-identical since the solver works in staged
   batches whose width follows the chunk (6 episodes on one device vs 1 per device here), and XLA's CPU
   kernels round differently across batch widths (vector body vs remainder loop): measured 3e-7 relative on
   the final feature error of unconverged episodes, 150 steps after the first difference."""
@@ -188,7 +189,7 @@ def test_sharded_4_devices_equals_1(full_run, sharded_run):
     a, b = _merged(full_run, c), _merged(sharded_run, c)
     for k in a:
       if a[k].dtype.kind == "f":
-        np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-9, err_msg=f"{c}: {k}")
+        np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-9, err_msg=f"{c}: {k}")
       else:
         np.testing.assert_array_equal(a[k], b[k], err_msg=f"{c}: {k}")
 

@@ -144,8 +144,8 @@ def test_lean_plant_matches_dynamic_plant():
   for r, g in zip(ref, got):
     np.testing.assert_allclose(np.asarray(g), np.asarray(r), rtol=1e-9, atol=1e-12)
   assert np.any(np.asarray(ref[2]) > 0) and np.any(np.asarray(ref[3]))  # crossings and saturation happened
-  # the reverse-mode precondition: no constraint rows (MJX's constraint solver is a while_loop, which
-  # reverse mode cannot differentiate; without rows mjx.forward skips it)
+  # the precondition of envs.multibody.step (the dynamic plant's physics): no constraint rows, which
+  # MuJoCo would add for limited joints or contacts
   import mujoco
   d = mujoco.MjData(robot.mj_model)
   d.qpos[:] = np.asarray(q0)
@@ -158,13 +158,13 @@ def test_lean_plant_matches_dynamic_plant():
 def test_servo_model_matches_envs():
   """At lag scale 1 the tuned servo keywords are `envs.dynamics.servo_lag_model`'s (lag matrix, measured
   velocity, disturbance estimate), the lag scales its rows, and decel / a_max come from the parameters."""
-  from envs import dynamics, plants
+  from envs import dynamics, multibody, plants
   scene = tune.default_scene()
   robot = scene.robot
   rng = np.random.default_rng(2)
   q = jnp.asarray(np.asarray(ibvs.HOME_Q) + 0.1 * rng.normal(size=N))
   v, qacc, u = (jnp.asarray(rng.normal(size=N)) for _ in range(3))
-  state = plants.PlantState(q=q, qd=v, data=tune.LeanData(q, v, u, qacc))
+  state = plants.PlantState(q=q, qd=v, data=multibody.StepData(q, v, u, qacc, jnp.zeros_like(q)))
   params = plants.PlantParams(limits=robot.limits, payload=jnp.asarray(4.0))
   limits_fn, servo_fn = tune.controller_models(robot, CFG)
   th = tune.theta_from(1.0, 0.5, 1.0)
