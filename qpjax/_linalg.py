@@ -171,14 +171,4 @@ def masked_spd_solve(H, mu, fixed, rhs, xb, barriers=True):
                 eye.astype(H.dtype))
   xb0 = jnp.where(fixed, xb, 0.0)
   r = jnp.where(fixed, xb, rhs - symv(H, xb0))
-  if H.ndim == 2 and H.dtype == jnp.float64:
-    # One problem: LAPACK's potrf and two trsv, three calls instead of ~25 fused kernels
-    # (the program's kernel count is what one problem's latency pays for). In float64 the
-    # masked matrix is safely positive definite: its free block has eigenvalues >= mu >=
-    # 1e-12 against a unit diagonal, far above Cholesky's backward error n^2 eps ~ 1e-14;
-    # float32 keeps the unrolled factor, whose pivots are floored.
-    L = jax.lax.linalg.cholesky(M, symmetrize_input=False)
-    return jax.lax.linalg.triangular_solve(L, jax.lax.linalg.triangular_solve(
-        L, r[:, None], left_side=True, lower=True), left_side=True, lower=True,
-        transpose_a=True)[:, 0]
   return chol_solve(chol_factor(M, barriers), r, barriers)
