@@ -9,8 +9,10 @@ On one GPU (float32 and float64, batches of 1M and 4M; see docs/bench_solver_gpu
 Sections (every peer is measured in the same run, on the same problems):
 1. latency, one robot (n = 7, m = 4), float64: jitted calls from numpy inputs, median and p99 of
    single calls: a trivial jitted function (the floor of a jitted call), `solve_box_lsq`,
-   `qp_control` cold and warm (the previous call's active set passed back as `active0`), and
-   daqp's C solver through its Python API on the same box problem.
+   `qp_control` cold and warm (the previous call's active set passed back as `active0`),
+   `qpjax.compile_control` (the real-robot recipe: one compiled call on one packed array, the
+   warm start fed back; one kernel with `--xla-small-loops 1048576`), and daqp's C solver
+   through its Python API on the same box problem.
 2. throughput: vmapped `solve_box_lsq` at batch sizes `--sizes`, float64 and float32, against a
    Python loop over daqp (CPU), qpax (interior point, vmap) and jaxopt's BoxCDQP (vmap).
 3. accuracy: every solver on `--acc-per-m` problems per m = 2..6 (mixed families, finite
@@ -448,6 +450,8 @@ class BenchSolverConfig:
   acc_per_m: int = _S(300, "accuracy problems per m = 2..6 (mixed families, finite boxes)")
   repeats: int = _S(5, "throughput: best of this many calls")
   latency_reps: int = _S(3000, "single calls per latency row (0: skip)")
+  xla_small_loops: int = _S(0, "set XLA's CPU small-loop hoisting threshold to this many bytes before jax starts "
+                            "(qpjax.compile_control's one-kernel flag, e.g. 1048576; 0: leave XLA_FLAGS as it is)")
   peers: str = _S("auto", "'auto' (the installed ones), 'none'", choices=("auto", "none"))
   peer_max_batch: int = _S(16384, "largest batch timed for the jax peers (daqp loop: 2000 problems, rate)")
   stages: str = _S("default", "'default' (qpjax.solver.STAGES) or 'single' (no straggler compaction)",
@@ -490,6 +494,9 @@ def parse_args(argv=None) -> BenchSolverConfig:
 
 def _main(argv=None) -> int:
   args = parse_args(argv)
+  if args.xla_small_loops:  # read when jax starts its CPU backend (below)
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_extra_options="
+                               f"xla_cpu_small_while_loop_byte_threshold={args.xla_small_loops}").strip()
 
   import jax
   jax.config.update("jax_enable_x64", True)
@@ -547,6 +554,24 @@ def _main(argv=None) -> int:
         "qp_control, control-loop sequence, cold": cold_seq,
         "qp_control, control-loop sequence, warm": warm_call,
     }
+    # the real-robot recipe: one compiled call on one packed array (qpjax.compile_control), the
+    # input filled in place, the output's active set fed back as the next warm start
+    packed = qpjax.compile_control(lim, 0.01, args.m, iters=K)
+    xbuf = np.zeros(4 * n + args.m * n + args.m)
+    pk = {"y": np.zeros(3 * n + 3)}
+
+    def packed_call(i):
+      packed.pack(qs[i % 64], qps[i % 64], P["A"][i % 64], bs[i % 64], out=xbuf)
+      return np.asarray(packed(xbuf))
+
+    def packed_warm(i):
+      packed.pack(seq_q[i % 256], pk["y"][:n], P["A"][0], seq_b, pk["y"][n:2 * n], pk["y"][2 * n:3 * n], out=xbuf)
+      pk["y"] = np.asarray(packed(xbuf))
+      return pk["y"]
+
+    one = "one kernel" if packed.one_kernel else "many kernels"
+    calls[f"compile_control, packed (qd, active set, flags; {one})"] = packed_call
+    calls[f"compile_control, packed, control-loop sequence, warm ({one})"] = packed_warm
     if "daqp (C, Python loop)" in peers:
       import daqp
       calls["daqp (C, Python API), same box problem"] = lambda i: _daqp_solve(

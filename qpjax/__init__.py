@@ -19,6 +19,8 @@ from qpjax.controller import ControlInfo
 from qpjax.controller import qp_control
 from qpjax.errors import QpjaxError
 from qpjax.limits import JointLimits
+from qpjax.realtime import CompiledControl
+from qpjax.realtime import compile_control
 from qpjax.rows import solve_lsq
 from qpjax.solver import SolveInfo
 from qpjax.solver import natural_residual
@@ -36,11 +38,13 @@ __all__ = [
     "BaselineInfo",
     "BoundInfo",
     "CONTROLLERS",
+    "CompiledControl",
     "ControlInfo",
     "JointLimits",
     "Limit",
     "QpjaxError",
     "SolveInfo",
+    "compile_control",
     "gradient_projection",
     "inverse_jacobian",
     "iterative_gpm",

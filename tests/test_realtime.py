@@ -1,0 +1,53 @@
+"""compile_control: the packed, compiled control step gives qp_control's answer (cold and warm)."""
+
+import jax
+import numpy as np
+import pytest
+
+import qpjax
+
+H = 0.01
+
+
+def _lim():
+  return qpjax.JointLimits(q_min=-np.ones(7) * 2, q_max=np.ones(7) * 2, v_max=np.full(7, 1.5),
+                           a_max=np.array([5, 5, 10, 10, 30, 30, 30.0]))
+
+
+def test_packed_step_is_qp_control_cold_and_warm():
+  lim = _lim()
+  ctl = qpjax.compile_control(lim, H, 4)
+  assert (ctl.n, ctl.m) == (7, 4) and ctl.dtype == np.float64
+  ref = jax.jit(lambda q, qd, A, b, al, au: qpjax.qp_control(lim, q, qd, A, b, H, active0=(al, au)))
+  rng = np.random.default_rng(0)
+  y = np.zeros(3 * 7 + 3)
+  limits_hit = 0
+  for k in range(24):
+    q = rng.uniform(-2, 2, 7); A = rng.standard_normal((4, 7)); b = 3 * rng.standard_normal(4)
+    warm = k % 2 == 1  # odd steps: warm start from the previous step's active set
+    al, au = (y[7:14] > 0.5, y[14:21] > 0.5) if warm else (np.zeros(7, bool), np.zeros(7, bool))
+    qd_prev = y[:7]
+    y = np.asarray(ctl(ctl.pack(q, qd_prev, A, b, al, au)))
+    qd, at_lo, at_hi, info = ctl.unpack(y)
+    qd_r, info_r = ref(q, qd_prev, A, b, al, au)
+    np.testing.assert_allclose(qd, np.asarray(qd_r), rtol=1e-12, atol=1e-14)
+    assert np.array_equal(at_lo, np.asarray(info_r.at_lower))
+    assert np.array_equal(at_hi, np.asarray(info_r.at_upper))
+    assert info == dict(iterations=int(info_r.iterations), fallback=bool(info_r.fallback),
+                        exact=bool(info_r.exact))
+    limits_hit += int(at_lo.any() or at_hi.any())
+  assert limits_hit > 4
+
+
+def test_packed_step_nonfinite_input_is_flagged():
+  ctl = qpjax.compile_control(_lim(), H, 4)
+  x = ctl.pack(np.zeros(7), np.zeros(7), np.full((4, 7), np.nan), np.zeros(4))
+  qd, _, _, info = ctl.unpack(ctl(x))
+  assert info["fallback"] and np.all(np.isfinite(qd))
+
+
+def test_compile_control_rejects_unpacked_options():
+  with pytest.raises(qpjax.QpjaxError):
+    qpjax.compile_control(_lim(), H, 4, active0=(np.zeros(7, bool),) * 2)
+  with pytest.raises(qpjax.QpjaxError):
+    qpjax.compile_control(_lim(), H, 0)
