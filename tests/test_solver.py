@@ -186,7 +186,7 @@ def test_free_motion_is_the_pseudo_inverse():
 
 
 def test_one_problem_and_batched_paths_agree(problems):
-  """One problem (LAPACK factor) and a batch (unrolled factor, chunked on the CPU) run the
+  """One problem (trailing axes of size 1) and a batch (chunked on the CPU) run the
   same iteration to the same optimum; the same point where the optimum is unique (free
   columns of full rank)."""
   A, b, lo, hi, fam, x_ref, f_ref = (v[::20] for v in problems)
@@ -205,10 +205,10 @@ def test_one_problem_and_batched_paths_agree(problems):
   assert np.all(err[unique] < 1e-6), err[unique].max()
 
 
-def test_unrolled_and_lapack_face_solves_agree():
-  """The two implementations of the masked SPD solve (`_linalg.masked_spd_solve`): the
-  unrolled factor (batches, float32) and LAPACK (one float64 problem), on nearly singular
-  systems too (rank 2, mu = 1e-12)."""
+def test_masked_face_solve_one_and_batched():
+  """The masked SPD solve (`_linalg.masked_spd_solve`, one unrolled Cholesky) for one problem and
+  for a batch (batch-trailing layout) is backward stable and keeps the fixed entries, on nearly
+  singular systems too (rank 2, mu = 1e-12)."""
   rng = np.random.default_rng(3)
   for rank in (7, 2):
     G = rng.standard_normal((64, rank, 7)); G /= np.linalg.norm(G, axis=1, keepdims=True)
