@@ -86,6 +86,7 @@ STAMP_KEYS = ("episodes", "steps", "chunk", "plant", "substeps", "seed", "tol_px
 # the files that define the episodes and the per-episode metrics (relative to the repository root): a resumed
 # run refuses chunks made when their SHA-256 differed. experiments/ (chunking, report) is not among them.
 EPISODE_SOURCES = ("envs/sampling.py", "envs/runner.py", "envs/plants.py", "envs/ibvs.py", "envs/robots.py",
+                   "envs/multibody.py",
                    "envs/dynamics.py", "envs/fov.py", "envs/distance.py", "envs/assets/*.xml", "qpjax/*.py")
 MANIFEST = "manifest.json"
 _warn = functools.partial(_cli.warn, PROG)
