@@ -30,8 +30,8 @@ def mass_and_bias(robot: Robot, q: jax.Array, qd: jax.Array | None = None, model
   m = robot.mjx_model if model is None else model
   q = jnp.asarray(q, m.body_mass.dtype)
   qd = jnp.zeros_like(q) if qd is None else jnp.asarray(qd, q.dtype)
-  bias, gravcomp = multibody.bias(m, q, qd)
-  return multibody.mass_matrix(m, q), bias - multibody.passive(m, qd, gravcomp)
+  M, bias, gravcomp = multibody.mass_and_bias(m, q, qd)
+  return M, bias - multibody.passive(m, qd, gravcomp)
 
 
 def servo_gains(robot: Robot) -> np.ndarray:

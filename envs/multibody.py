@@ -259,6 +259,15 @@ def bias(m: mjx.Model, q: jax.Array, qd: jax.Array | None = None):
   return _bias(m, fr, bd, qd), _gravcomp(m, bd)
 
 
+def mass_and_bias(m: mjx.Model, q: jax.Array, qd: jax.Array | None = None):
+  """(M (n, n), qfrc_bias (n,), qfrc_gravcomp (n,)) at (q, qd) from one pass over the frames
+  (`mass_matrix` and `bias` together; qd defaults to 0)."""
+  fr = frames(m, q)
+  bd = _bodies(m, fr)
+  qd = jnp.zeros_like(fr.xaxis[:, 0]) if qd is None else jnp.asarray(qd, fr.xpos.dtype)
+  return _mass(m, bd), _bias(m, fr, bd, qd), _gravcomp(m, bd)
+
+
 def _inf_range(limited, rng):
   inf = jnp.array([-jnp.inf, jnp.inf], rng.dtype)
   return jnp.where(jnp.asarray(limited)[:, None], rng, inf)
@@ -299,11 +308,7 @@ def step(m: mjx.Model, qpos: jax.Array, qvel: jax.Array, ctrl: jax.Array) -> Ste
   accepts): actuation, damping, gravity compensation, and the Euler integrator with implicit damping."""
   qpos = jnp.asarray(qpos, m.body_pos.dtype)
   qvel = jnp.asarray(qvel, qpos.dtype)
-  fr = frames(m, qpos)
-  bd = _bodies(m, fr)
-  M = _mass(m, bd)
-  c = _bias(m, fr, bd, qvel)
-  gc = _gravcomp(m, bd)
+  M, c, gc = mass_and_bias(m, qpos, qvel)
   tau = actuation(m, qpos, qvel, ctrl, gc)
   f = tau + passive(m, qvel, gc) - c
   h = m.opt.timestep
