@@ -25,8 +25,11 @@ plant -- with optax adam. The loss is the time-mean squared feature error of eac
 error squared (mean over the batch); nothing in it is about limits. The controller passed to the runner
 is a closure over the policy parameters: it receives (limits, q, qd_prev, A, b_ibvs, h), and b_ibvs =
 -lam (s - s*) carries the feature error, so the runner and its `Metrics` are used as they are. The
-controller call and the plant step are wrapped in `jax.checkpoint` (--remat, default on) so that the
-backward pass stores one state per control period, not the solver's or the physics substeps' internals.
+plant step and the servo model are wrapped in `jax.checkpoint` (--remat, default on) so that the
+backward pass stores one state per control period, not the physics substeps' internals. The controller
+call is not: a rematerialised solver re-runs in another XLA program, whose rounding can flip an active-set
+decision at a near tie and give the gradient of another face (docs/compile_times.md); its residuals are
+n x n per period, small next to the plant's.
 
 All three arms run in ONE compiled program (the arm is a traced index of a `lax.switch` outside the
 episode vmap, so only the chosen branch executes), which also serves the evaluations (their gradient is
@@ -110,7 +113,7 @@ class PolicyConfig:
   eval_episodes: int = 64       # held-out test episodes (rounded up to a multiple of batch)
   val_episodes: int = 32        # validation episodes: learning curve and best-step selection
   eval_every: int = 10          # validation every this many steps (0: only after the last)
-  remat: bool = True            # jax.checkpoint on the controller call and the plant step
+  remat: bool = True            # jax.checkpoint on the plant step and the servo model (not the controller)
   fast_compile: bool = True
   seed: int = 0
 
@@ -239,8 +242,6 @@ def make_controller(params, arm, cfg: PolicyConfig):
   def step(params, arm, limits, q, qd_prev, A, b_ibvs, h, servo):
     b = pol(params, limits, q, qd_prev, b_ibvs)
     return arm_command(arm, limits, q, qd_prev, A, b.astype(A.dtype), h, servo, cfg.damping)
-
-  step = jax.checkpoint(step) if cfg.remat else step
 
   def controller(limits, q, qd_prev, A, b, h, *, J=None, **servo):
     del J
@@ -545,7 +546,7 @@ class PolicyCLIConfig:
                                     "through every arm", sep=",", metavar="L1,L2")
   max_train_s: float = _S(0.0, "stop training (all arms at the same step) after this many seconds; 0 = no limit "
                           "(default)")
-  remat: bool = _S(_D.remat, "jax.checkpoint on the controller call and the plant step (--no-remat: none, more "
+  remat: bool = _S(_D.remat, "jax.checkpoint on the plant step and the servo model (--no-remat: none, more "
                    "memory)")
   fast_compile: bool = _S(_D.fast_compile, "XLA fast-compile options (--no-fast-compile: full XLA optimisation, "
                           "slower compile)")
