@@ -150,6 +150,24 @@ def chol_solve(factor, r, barriers=True):
   return jnp.stack(y)
 
 
+@jax.custom_jvp
+def spd_solve(G, r):
+  r"""Solve :math:`G y = r` for small SPD G (k, k, *bs), r (k, *bs) by one unrolled Cholesky
+  factorisation, differentiated as a linear solve: :math:`\dot y = G^{-1}(\dot r - \dot G y)`
+  with the same factor (a derivative through the factorisation's own operations would be a
+  program several times larger, for the same numbers)."""
+  return chol_solve(chol_factor(G, False), r, False)
+
+
+@spd_solve.defjvp
+def _spd_solve_jvp(primals, tangents):
+  G, r = primals
+  dG, dr = tangents
+  factor = chol_factor(G, False)
+  y = chol_solve(factor, r, False)
+  return y, chol_solve(factor, dr - symv(dG, y), False)
+
+
 def masked_spd_solve(H, mu, fixed, rhs, xb, barriers=True):
   r"""Solve the SPD system restricted to the free variables, the others fixed:
 
@@ -171,4 +189,6 @@ def masked_spd_solve(H, mu, fixed, rhs, xb, barriers=True):
                 eye.astype(H.dtype))
   xb0 = jnp.where(fixed, xb, 0.0)
   r = jnp.where(fixed, xb, rhs - symv(H, xb0))
+  if not barriers:  # the differentiated path
+    return spd_solve(M, r)
   return chol_solve(chol_factor(M, barriers), r, barriers)

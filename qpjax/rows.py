@@ -633,6 +633,9 @@ def _solve_jvp(iters1, iters2, primals, tangents):
   return o, tan
 
 
+_solve_jit = jax.jit(_solve, static_argnums=(9, 10))  # one program per shape (see `qpjax.solver`)
+
+
 def solve_lsq(A, b, lo, hi, G=None, g=None, weights=None, *, damping=0.0, x0=None,
               iters: int | None = None):
   r"""Solve min 1/2||W(Ax - b)||^2 (+ 1/2 damping ||WA||_F^2 ||x||^2) s.t. lo <= x <= hi, G x <= g.
@@ -709,7 +712,7 @@ def solve_lsq(A, b, lo, hi, G=None, g=None, weights=None, *, damping=0.0, x0=Non
   G = G.astype(dt)
   g = g.astype(dt)
   iters = DEFAULT_ITERS if iters is None else int(iters)
-  o = _solve(A, b, lo, hi, w, G, g, damping, x0, iters, iters)
+  o = _solve_jit(A, b, lo, hi, w, G, g, damping, x0, iters, iters)
   info = LsqInfo(o.objective, o.viol, o.relaxed, o.act, o.nu, o.at_lo, o.at_hi, o.residual,
                  o.it, o.conv, o.bad)
   return o.x, info

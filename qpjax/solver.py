@@ -642,7 +642,7 @@ def solve_box_lsq(A, b, lo, hi, weights=None, eps=DEFAULT_EPS, iters: int = DEFA
   else:
     al = jnp.broadcast_to(jnp.asarray(active0[0], bool), (n,))
     au = jnp.broadcast_to(jnp.asarray(active0[1], bool), (n,))
-  o = _solve(A, b, lo, hi, w, eps, damping, al, au, x0, int(iters), active0 is not None)
+  o = _solve_jit(A, b, lo, hi, w, eps, damping, al, au, x0, int(iters), active0 is not None)
   info = SolveInfo(residual=o.residual, objective=o.objective, at_lower=o.at_lo,
                    at_upper=o.at_hi, exact=o.exact, iterations=o.it, nonfinite=o.bad,
                    converged=o.conv)
@@ -654,6 +654,11 @@ def _solve(A, b, lo, hi, w, eps, damping, al, au, x0, iters, warm):
   """The iteration's `_Out`; its derivative is that of `_final`, the closed form on the
   final face (implicit differentiation, SPEC section 4)."""
   return _iterate(iters, warm)(A, b, lo, hi, w, eps, damping, al, au, x0)
+
+
+# One program per shape: an eager call compiles the whole solve once (not each of its operations;
+# measured 5.3 s per first call and 75 ms per later call op by op); inside a caller's jit it is inlined.
+_solve_jit = jax.jit(_solve, static_argnums=(10, 11))
 
 
 def _float0_like(x):

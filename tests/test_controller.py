@@ -42,11 +42,11 @@ def test_command_always_inside_box_and_limits():
     assert np.allclose(np.asarray(qi), qd[i], atol=1e-10)
 
 
-def _fd(f, x, d, h=1e-4):  # the solve is accurate to ~1e-11: keep h well above that
-  return (np.asarray(f(x + h * d)) - np.asarray(f(x - h * d))) / (2 * h)
-
-
 def test_gradients_match_finite_differences():
+  """jvp and grad of the command with respect to b, A, a_max, q and qd_prev against central
+  differences, with two joints at active constraints; jacfwd in a_max is finite. One program
+  each for the differences, the jvps (a batch of tangents, one input at a time) and the grad
+  (every input at once)."""
   lim, A, rng = _setup(2)
   q = jnp.array([0.3, -0.2, 1.9969, 0.1, -1.9967, 0.0, 0.5])  # two joints near limits
   qd_prev = jnp.array([0.0, 0.2, 0.1, -0.1, -0.1, 0.0, 0.3])
@@ -54,25 +54,30 @@ def test_gradients_match_finite_differences():
   qd, info = qpjax.qp_control(lim, q, qd_prev, A, b, H)
   assert int(np.sum(np.asarray(info.at_lower | info.at_upper))) >= 2  # constraints active
   w = jnp.asarray(rng.standard_normal(7))
-  cases = {
-      "b": (b, lambda v: qpjax.qp_control(lim, q, qd_prev, A, v, H)[0]),
-      "A": (jnp.asarray(A), lambda v: qpjax.qp_control(lim, q, qd_prev, v, b, H)[0]),
-      "a_max": (lim.a_max, lambda v: qpjax.qp_control(lim.replace(a_max=v), q, qd_prev, A, b, H)[0]),
-      "q": (q, lambda v: qpjax.qp_control(lim, v, qd_prev, A, b, H)[0]),
-      "qd_prev": (qd_prev, lambda v: qpjax.qp_control(lim, q, v, A, b, H)[0]),
-  }
-  nonzero = 0
-  for name, (x, f) in cases.items():
-    d = jnp.asarray(rng.standard_normal(np.shape(x)))
-    fd = _fd(f, x, d)
-    _, jv = jax.jvp(f, (x,), (d,))
-    assert np.allclose(np.asarray(jv), fd, atol=1e-6, rtol=1e-5), name
-    g = jax.grad(lambda v: jnp.dot(w, f(v)))(x)
-    assert float(jnp.sum(g * d)) == pytest.approx(float(np.dot(np.asarray(w), fd)), abs=1e-6, rel=1e-5), name
-    nonzero += np.abs(fd).max() > 1e-8
-  assert nonzero == len(cases)  # every input actually influences the command
-  jac = jax.jacfwd(lambda v: qpjax.qp_control(lim.replace(a_max=v), q, qd_prev, A, b, H)[0])(lim.a_max)
-  assert jac.shape == (7, 7) and np.all(np.isfinite(np.asarray(jac)))
+  names = ("b", "A", "a_max", "q", "qd_prev")
+  x0 = (b, jnp.asarray(A), lim.a_max, q, qd_prev)
+
+  def f(b, A, a_max, q, qd_prev):
+    return qpjax.qp_control(lim.replace(a_max=a_max), q, qd_prev, A, b, H)[0]
+
+  ds = [jnp.asarray(rng.standard_normal(np.shape(x))) for x in x0]
+  # tangent i: d_i in input i, zero elsewhere; then the 7 unit tangents of a_max (jacfwd)
+  tangents = [tuple(ds[j] if j == i else jnp.zeros_like(x) for j, x in enumerate(x0)) for i in range(5)]
+  tangents += [tuple(jnp.eye(7)[k] if j == 2 else jnp.zeros_like(x) for j, x in enumerate(x0)) for k in range(7)]
+  stack = lambda ts: tuple(jnp.stack(c) for c in zip(*ts))
+  h = 1e-4  # the solve is accurate to ~1e-11: keep h well above that
+  points = stack([tuple(x + s * h * t for x, t in zip(x0, tg)) for tg in tangents[:5] for s in (1, -1)])
+  vals = np.asarray(jax.jit(jax.vmap(f))(*points)).reshape(5, 2, 7)
+  fd = (vals[:, 0] - vals[:, 1]) / (2 * h)
+  jv = np.asarray(jax.jit(jax.vmap(lambda t: jax.jvp(f, x0, t)[1]))(stack(tangents)))
+  g = jax.jit(jax.grad(lambda *x: jnp.dot(w, f(*x)), argnums=tuple(range(5))))(*x0)
+  for i, name in enumerate(names):
+    assert np.allclose(jv[i], fd[i], atol=1e-6, rtol=1e-5), name
+    assert float(jnp.sum(g[i] * ds[i])) == pytest.approx(float(np.dot(np.asarray(w), fd[i])), abs=1e-6,
+                                                         rel=1e-5), name
+  assert np.all(np.abs(fd).max(axis=1) > 1e-8)  # every input actually influences the command
+  jac = jv[5:].T  # d qd / d a_max, (7, 7)
+  assert jac.shape == (7, 7) and np.all(np.isfinite(jac)) and np.abs(jac).max() > 0
 
 
 @pytest.mark.parametrize("where", ["A", "b", "q", "qd_prev"])
