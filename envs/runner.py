@@ -226,6 +226,50 @@ def stack_rows(*models: Callable) -> Callable:
   return stacked
 
 
+@dataclasses.dataclass(frozen=True)
+class ControlSpec:
+  """A controller with the models the runner evaluates for it at every step (`run_episode`'s arguments of the
+  same names)."""
+
+  controller: Callable
+  limits_model: LimitsModel | None = None
+  servo_model: ServoModel | None = None
+  rows_model: RowsModel | None = None
+
+
+class SwitchInfo(NamedTuple):
+  """The info of a `Switch` step: what the runner reads of any controller's info."""
+
+  fallback: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Switch:
+  """Several controllers in one program: ``run_episode(scene, Switch(specs, index), ...)`` runs ``specs[index]``
+  (a `ControlSpec` each: the controller and its models), `jax.lax.switch` on a traced int ``index`` that is the
+  same for the whole batch (an argument of the jitted function outside its `jax.vmap`, so that only the chosen
+  branch runs). The episode program (observation, plant, metrics) is compiled once for all of them instead of
+  once per controller; each branch returns the command and its info's ``fallback`` (`SwitchInfo`).
+
+  A controller's results do not depend on which others share the switch (measured bitwise on the default
+  sweep: qp alone, with one, two or four others), because each branch is its own computation of the
+  conditional; a one-controller switch is padded with a branch that holds the previous command (an XLA
+  conditional of one branch would be inlined, and fused differently, into the step). The index is clamped
+  to the branches (`jax.lax.switch`): pass 0 .. len(specs) - 1."""
+
+  specs: tuple
+  index: Any
+
+  def __post_init__(self):
+    if not self.specs or not all(isinstance(c, ControlSpec) for c in self.specs):
+      raise QpjaxError(f"Switch: give one or more ControlSpec, got {self.specs!r}")
+
+
+def _check_switch(controller, *models) -> None:
+  if isinstance(controller, Switch) and any(m is not None for m in models):
+    raise QpjaxError("with a Switch of controllers, give the models in its ControlSpecs, not as arguments")
+
+
 class StepResult(NamedTuple):
   """What `control_step` returns: the command qd (n,), the controller's info, the plant state after the
   period and the plant's `PlantEvents`."""
@@ -253,11 +297,30 @@ def control_step(scene: ibvs.IbvsScene, controller: Callable, plant: Plant, limi
   """
   A, b = ibvs.task(scene, obs, s_star, s=s_used, Z_est=obs.Z * depth_scale, f_est=scene.f * focal_scale,
                    lam=lam)
-  lim = limits if limits_model is None else limits_model(limits, state, params)
-  servo = {} if servo_model is None else servo_model(state, params)
-  if rows_model is not None:
-    servo = dict(servo, **dict(zip(("G", "g"), rows_model(scene, obs, s_used, A, h, qd_cmd))))
-  qd, info = controller(lim, state.q, qd_cmd, A, b, h, J=obs.kin.jac, **servo)
+
+  def command(spec: ControlSpec):
+    lim = limits if spec.limits_model is None else spec.limits_model(limits, state, params)
+    servo = {} if spec.servo_model is None else spec.servo_model(state, params)
+    if spec.rows_model is not None:
+      servo = dict(servo, **dict(zip(("G", "g"), spec.rows_model(scene, obs, s_used, A, h, qd_cmd))))
+    return spec.controller(lim, state.q, qd_cmd, A, b, h, J=obs.kin.jac, **servo)
+
+  _check_switch(controller, limits_model, servo_model, rows_model)
+  if isinstance(controller, Switch):
+    def branch(spec):
+      def run(_):
+        qd, info = command(spec)
+        return qd, SwitchInfo(jnp.asarray(info.fallback, bool))
+      return run
+
+    def hold(_):  # pads a one-controller switch (never chosen by a valid index): see `Switch`
+      return jnp.asarray(qd_cmd, obs.s.dtype), SwitchInfo(jnp.ones((), bool))
+
+    branches = [branch(c) for c in controller.specs]
+    branches += [hold] if len(branches) == 1 else []
+    qd, info = jax.lax.switch(jnp.asarray(controller.index, jnp.int32), branches, None)
+  else:
+    qd, info = command(ControlSpec(controller, limits_model, servo_model, rows_model))
   new_state, events = plant.step(state, qd, h, params)
   return StepResult(qd=qd, info=info, state=new_state, events=events)
 
@@ -343,7 +406,8 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
 
   Args:
     scene: the IBVS scene (closed over: constants).
-    controller: `qd, info = controller(limits, q, qd_prev, A, b, h, J=J)`.
+    controller: `qd, info = controller(limits, q, qd_prev, A, b, h, J=J)`, or a `Switch` of several (each with
+      its models; the model arguments below are then None).
     ep: the `Episode`.
     T: number of control steps (static).
     plant: a `Plant` (default: kinematic, ramp integration).
@@ -368,6 +432,7 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
     (Metrics, Trace or None).
   """
   plant = kinematic_plant("ramp") if plant is None else plant
+  _check_switch(controller, limits_model, servo_model, rows_model)
   if stride < 0 or (stride and T % stride):
     raise QpjaxError(f"stride must be 0 or divide T = {T}, got {stride}")
   k = scene.corners.shape[0]

@@ -122,7 +122,9 @@ class SweepConfig:
   obstacles: bool = _S(False, "measure every episode's closest approach of the arm's links to the obstacle scene's "
                        "table and wall (envs.distance; the simulator never touches them): the report's "
                        "penetration column; the dist rows keep the links off them")
-  compile_workers: int = _S(2, "parallel compiles")
+  compile_workers: int = _S(2, "parallel compiles (the sampler beside the episode programs)")
+  programs: int = _S(1, "episode programs the controllers are grouped into (1: one program for all, the least "
+                     "compile work; more: smaller programs that compile in parallel where cores are free)")
   max_chunks: int = _S(0, "stop after writing this many chunk files (0 = all; for tests / time slicing)")
   distributed: bool = _S(False, "multi-process: envs.sharding.initialize_distributed() (docs/sweep_runs.md)")
   coordinator: str | None = _S(None, "with --distributed: coordinator HOST:PORT (default: JAX_COORDINATOR_ADDRESS "
@@ -240,8 +242,8 @@ def parse_args(argv=None) -> SweepConfig:
   if a.preset == "mixture":
     from envs import sampling as _sampling
     samp = {**_sampling.MIXTURE, **samp}
-  r.at_least(episodes=1, steps=1, chunk=1, substeps=0, compile_workers=1, max_chunks=0, num_processes=1,
-             process_id=0)
+  r.at_least(episodes=1, steps=1, chunk=1, substeps=0, compile_workers=1, programs=1, max_chunks=0,
+             num_processes=1, process_id=0)
   if not (math.isfinite(a.tol_px) and a.tol_px > 0):
     raise QpjaxError(f"{r.where('tol_px')} must be > 0, got {a.tol_px}")
   if not a.out:
@@ -586,9 +588,11 @@ def plan(args: SweepConfig, st: Setup) -> dict:
 
 
 class Programs:
-  """The sharded programs of a run: the episode sampler and one runner per controller in `needed`, each
-  compiled once (`compile`), with compile / run seconds and episode counts in `timing` (per controller and
-  "_sampler")."""
+  """The sharded programs of a run: the episode sampler and the episode programs of the controllers in
+  `needed`, one program per group of controllers (`envs.runner.Switch`: the controller is a traced index, so
+  the observation, plant and metrics are compiled once per group, not once per controller; --compile-workers
+  groups, compiled in --compile-workers threads with the sampler), with compile / run seconds and episode counts
+  in `timing` (per controller, "_sampler" and "_program<g>" with its controllers)."""
 
   def __init__(self, args: SweepConfig, st: Setup, needed: list):
     import jax
@@ -602,12 +606,26 @@ class Programs:
     self.key = jax.random.PRNGKey(args.seed)
     self.sampler = sharding.shard_batched(lambda k, idx: sampling.sample_episodes(st.scene, st.sampling, k, idx),
                                           self.mesh, n_replicated=1)
-    self.runners = {n: sharding.shard_batched(jax.vmap(functools.partial(
-        runner.run_episode, st.scene, qpjax.CONTROLLERS[st.split[n][0]], T=args.steps, plant=st.plant,
-        tol_px=args.tol_px, limits_model=st.models[n][0], servo_model=st.models[n][1],
-        rows_model=st.models[n][2], clearance_model=clearance)), self.mesh)
-        for n in needed}
-    self.timing = {n: dict(compile_s=0.0, run_s=0.0, episodes=0) for n in st.names + ["_sampler"]}
+    # the controllers in --programs groups, one program each (the observation, plant and metrics are compiled
+    # once per program: one program is the least compile work, measured on the 2-core CPU)
+    n_groups = max(1, min(len(needed), self.args.programs))
+    self.groups = [needed[i::n_groups] for i in range(n_groups)] if needed else []
+    self.slot = {n: (f"_program{g}", i) for g, group in enumerate(self.groups) for i, n in enumerate(group)}
+
+    def program(group):
+      specs = tuple(runner.ControlSpec(qpjax.CONTROLLERS[st.split[n][0]], *st.models[n]) for n in group)
+
+      def episodes(index, eps):
+        return jax.vmap(lambda ep: runner.run_episode(st.scene, runner.Switch(specs, index), ep, T=args.steps,
+                                                      plant=st.plant, tol_px=args.tol_px,
+                                                      clearance_model=clearance))(eps)
+      return sharding.shard_batched(episodes, self.mesh, n_replicated=1)
+
+    self.programs = {f"_program{g}": program(group) for g, group in enumerate(self.groups)}
+    self.timing = {n: dict(run_s=0.0, episodes=0) for n in st.names}
+    self.timing["_sampler"] = dict(compile_s=0.0, run_s=0.0, episodes=0)
+    for g, group in enumerate(self.groups):
+      self.timing[f"_program{g}"] = dict(compile_s=0.0, controllers=list(group))
     self.compiled = {}
 
   def valid(self, c: int) -> int:
@@ -631,40 +649,51 @@ class Programs:
     return eps, sharding.gather(fac)
 
   def compile(self, c0: int, progress: bool):
-    """Compile the sampler on chunk c0, sample it, then compile every needed runner on those episodes
-    (--compile-workers threads); returns (c0, episodes, factors) to reuse."""
+    """Compile the sampler and the episode programs (--compile-workers threads; the programs are lowered on
+    the sampler's output shapes), then sample chunk c0; returns (c0, episodes, factors) to reuse."""
     import concurrent.futures
 
+    import jax
     from tqdm import tqdm
+
+    from envs import sharding
 
     def compile_one(fn, *a):
       t = time.perf_counter()
       c = fn.lower(*a).compile()
       return c, time.perf_counter() - t
 
-    bar = tqdm(total=1 + len(self.needed), unit="program", desc="compile", disable=not progress)
-    bar.set_postfix_str("sampler")
-    self.compiled["_sampler"], self.timing["_sampler"]["compile_s"] = compile_one(self.sampler, self.key,
-                                                                                  self.indices(c0))
-    bar.update(1)
-    first = (c0, *self.sample(c0))
+    idx = self.indices(c0)
+    eps_shape = jax.eval_shape(self.sampler, self.key, idx)[0]
+    split = sharding.episode_sharding(self.mesh)
+    eps_abs = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=split), eps_shape)
+    jobs = {"_sampler": (self.sampler, self.key, idx)}
+    jobs.update({k: (p, self.index(0), eps_abs) for k, p in self.programs.items()})
+    bar = tqdm(total=len(jobs), unit="program", desc="compile", disable=not progress)
+    bar.set_postfix_str(f"sampler, {len(self.needed)} controllers in {len(self.programs)} programs")
     with concurrent.futures.ThreadPoolExecutor(max(1, self.args.compile_workers)) as pool:
-      futures = {pool.submit(compile_one, self.runners[n], first[1]): n for n in self.needed}
-      bar.set_postfix_str(", ".join(self.needed))
+      futures = {pool.submit(compile_one, *job): k for k, job in jobs.items()}
       for f in concurrent.futures.as_completed(futures):
-        n = futures[f]
-        self.compiled[n], self.timing[n]["compile_s"] = f.result()
+        k = futures[f]
+        self.compiled[k], self.timing[k]["compile_s"] = f.result()
         bar.update(1)
-        bar.set_postfix_str(f"{n} done")
+        bar.set_postfix_str(f"{'sampler' if k == '_sampler' else ', '.join(self.timing[k]['controllers'])} done")
     bar.close()
-    return first
+    return (c0, *self.sample(c0))
+
+  def index(self, i: int):
+    """The episode program's controller index i, replicated over the mesh (every process passes the same)."""
+    import jax
+    return jax.make_array_from_callback((), jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec()),
+                                        lambda _: np.asarray(i, np.int32))
 
   def run(self, n: str, c: int, eps):
     """Controller n's metrics on chunk c's episodes (gathered to every process)."""
     import jax
     from envs import sharding
     t = time.perf_counter()
-    m, _ = self.compiled[n](eps)
+    prog, i = self.slot[n]
+    m, _ = self.compiled[prog](self.index(i), eps)
     jax.block_until_ready(m)
     self.timing[n]["run_s"] += time.perf_counter() - t
     self.timing[n]["episodes"] += self.valid(c)

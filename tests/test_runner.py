@@ -146,6 +146,14 @@ def test_validation(scene):
   with pytest.raises(QpjaxError, match="stride"):
     runner.run_episode(scene, pinv_controller, runner.episode_at(runner.stack_episodes(
         [runner.make_episode(scene, home, s_star=np.zeros(4))]), 0), T=7, stride=3)
+  with pytest.raises(QpjaxError, match="ControlSpec"):
+    runner.Switch((pinv_controller,), 0)
+  with pytest.raises(QpjaxError, match="ControlSpec"):
+    runner.Switch((), 0)
+  ep = runner.make_episode(scene, home, s_star=ibvs.observe(scene, home).s)
+  with pytest.raises(QpjaxError, match="models in its ControlSpecs"):
+    runner.run_episode(scene, runner.Switch((runner.ControlSpec(pinv_controller),), 0), ep, T=2,
+                       limits_model=lambda lim, state, params: lim)
 
 
 def test_limits_model_hook(programs, episodes):
