@@ -1,7 +1,7 @@
 """envs.runner (SPEC section 9): batched episodes under jit + vmap + scan with a stand-in controller.
 
-One batch shape (B = 4, T = 50) and module-scoped fixtures, so each runner compiles once; the module's four
-programs (batched, single-episode, and the two limits-model runners) are compiled together in threads by the
+One batch shape (B = 4, T = 50) and module-scoped fixtures, so each runner compiles once; the module's three
+programs (batched, single-episode, and the limits-model switch) are compiled together in threads by the
 `programs` fixture (tests/conftest.py: compile_in_threads), so that two compile at a time on the 2-core CPU.
 """
 
@@ -64,8 +64,8 @@ T2 = 5  # the limits-model hook's horizon
 @pytest.fixture(scope="module")
 def programs(scene, episodes, compile_parallel):
   """Every program of the module, compiled once and in parallel: the batched runner (make_runner), the
-  jitted single episode (run_episode), and make_runner(batched=False) of `rate_controller` without and with
-  a limits_model (which records the state type it is traced with in ``seen``)."""
+  jitted single episode (run_episode), and one episode of `rate_controller` without and with a limits_model
+  (which records the state type it is traced with in ``seen``), the two branches of a `runner.Switch`."""
   seen = []
 
   def model(limits, state, params):
@@ -73,13 +73,14 @@ def programs(scene, episodes, compile_parallel):
     return limits.replace(a_max=2.0 * limits.a_max)
 
   ep0 = runner.episode_at(episodes, 0)
+  specs = (runner.ControlSpec(rate_controller), runner.ControlSpec(rate_controller, limits_model=model))
   jobs = dict(
       batched=(runner.make_runner(scene, pinv_controller, T=T, tol_px=1.0, stride=10), (episodes,)),
       single=(jax.jit(lambda ep: runner.run_episode(scene, pinv_controller, ep, T=T, tol_px=1.0, stride=10)),
               (ep0,)),
-      rate=(runner.make_runner(scene, rate_controller, T=T2, stride=1, batched=False), (ep0,)),
-      rate_model=(runner.make_runner(scene, rate_controller, T=T2, stride=1, batched=False, limits_model=model),
-                  (ep0,)))
+      # the rate controller without and with the limits model, as the two branches of one `runner.Switch`
+      rate=(jax.jit(lambda i, ep: runner.run_episode(scene, runner.Switch(specs, i), ep, T=T2, stride=1)),
+            (jnp.int32(0), ep0)))
   return compile_parallel(jobs), seen
 
 
@@ -158,12 +159,13 @@ def test_validation(scene):
 
 def test_limits_model_hook(programs, episodes):
   """With a limits_model the controller gets its limits at every step (here 2 x a_max), and the runner
-  reports the velocity tracking error (kinematic plant: the command is followed exactly). The runners and
+  reports the velocity tracking error (kinematic plant: the command is followed exactly); both as branches of
+  one `runner.Switch`, whose models are evaluated inside their branch. The runners and
   the model are the `programs` fixture's."""
   progs, seen = programs
   ep = runner.episode_at(episodes, 0)
-  m0, tr0 = progs["rate"](ep)
-  m1, tr1 = progs["rate_model"](ep)
+  m0, tr0 = progs["rate"](jnp.int32(0), ep)
+  m1, tr1 = progs["rate"](jnp.int32(1), ep)
   assert seen == ["PlantState"]  # traced once, with the plant state
   a = np.asarray(ep.limits.a_max)
   np.testing.assert_allclose(np.asarray(tr0.qd), np.broadcast_to(1e-3 * a, (T2, 7)))
