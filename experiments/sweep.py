@@ -588,11 +588,11 @@ def plan(args: SweepConfig, st: Setup) -> dict:
 
 
 class Programs:
-  """The sharded programs of a run: the episode sampler and the episode programs of the controllers in
-  `needed`, one program per group of controllers (`envs.runner.Switch`: the controller is a traced index, so
-  the observation, plant and metrics are compiled once per group, not once per controller; --compile-workers
-  groups, compiled in --compile-workers threads with the sampler), with compile / run seconds and episode counts
-  in `timing` (per controller, "_sampler" and "_program<g>" with its controllers)."""
+  """The sharded programs of a run: the episode sampler and the episode programs of the controllers still
+  `needed`, one program per group of the run's controllers (`envs.runner.Switch`: the controller is a traced
+  index, so the observation, plant and metrics are compiled once per group, not once per controller; --programs
+  groups, compiled in --compile-workers threads with the sampler), with compile / run seconds and episode
+  counts in `timing` (per controller, "_sampler" and "_program<g>" with its controllers)."""
 
   def __init__(self, args: SweepConfig, st: Setup, needed: list):
     import jax
@@ -606,10 +606,14 @@ class Programs:
     self.key = jax.random.PRNGKey(args.seed)
     self.sampler = sharding.shard_batched(lambda k, idx: sampling.sample_episodes(st.scene, st.sampling, k, idx),
                                           self.mesh, n_replicated=1)
-    # the controllers in --programs groups, one program each (the observation, plant and metrics are compiled
-    # once per program: one program is the least compile work, measured on the 2-core CPU)
-    n_groups = max(1, min(len(needed), self.args.programs))
-    self.groups = [needed[i::n_groups] for i in range(n_groups)] if needed else []
+    # The run's controllers in --programs groups, one program each (the observation, plant and metrics are
+    # compiled once per program: one program is the least compile work, measured on the 2-core CPU). Every
+    # controller of the run is in a program, not only those still `needed`, so that a resumed run compiles the
+    # same programs as the first invocation (persistent-cache hits); a program none of whose controllers is
+    # needed is not compiled.
+    n_groups = max(1, min(len(st.names), self.args.programs))
+    groups = [st.names[i::n_groups] for i in range(n_groups)]
+    self.groups = [g for g in groups if any(n in needed for n in g)]
     self.slot = {n: (f"_program{g}", i) for g, group in enumerate(self.groups) for i, n in enumerate(group)}
 
     def program(group):
@@ -670,7 +674,7 @@ class Programs:
     jobs = {"_sampler": (self.sampler, self.key, idx)}
     jobs.update({k: (p, self.index(0), eps_abs) for k, p in self.programs.items()})
     bar = tqdm(total=len(jobs), unit="program", desc="compile", disable=not progress)
-    bar.set_postfix_str(f"sampler, {len(self.needed)} controllers in {len(self.programs)} programs")
+    bar.set_postfix_str(f"sampler, {len(self.slot)} controllers in {len(self.programs)} programs")
     with concurrent.futures.ThreadPoolExecutor(max(1, self.args.compile_workers)) as pool:
       futures = {pool.submit(compile_one, *job): k for k, job in jobs.items()}
       for f in concurrent.futures.as_completed(futures):
