@@ -16,7 +16,9 @@ state, `envs.dynamics.LIMITS_MODELS`: torque, torque80 / torque50 = 0.8 / 0.5 x 
 capped by the constant estimate) on the same episodes as "qp" with the constant estimates; "qp@lag" runs the
 lag-aware bound (`envs.dynamics.SERVO_MODELS`: lag = the servos' lag matrix, the measured velocity and a
 disturbance observer; lagdiag, lagonly = ablations; docs/lag_bounds.md); "qp@torque+lag" both; "qp@fov" adds the
-field-of-view rows of `envs.fov` (the features kept inside the image minus a margin; `qpjax.solve_lsq`).
+field-of-view rows of `envs.fov` (the features kept inside the image minus a margin; `qpjax.solve_lsq`); "qp@fovr"
+the robust ones (`envs.fov.ROWS_MODELS`: held for depth errors up to 1.5x and one period of latency, with a slow
+zone near the border where commands change no faster than a plant at 0.4x the estimated accelerations follows).
 
 Chunked, resumable, checked (docs/sweep_runs.md): the episodes are processed in chunks of --chunk; each
 chunk's per-episode metrics are written atomically (temp file + os.replace) to
@@ -1127,7 +1129,8 @@ def write_report(out: str, controllers=None, n_episodes: int | None = None) -> d
          "at the end of a period. 'ctrl@model': the controller with models joined by '+': configuration-"
          "dependent acceleration limits (envs.dynamics.LIMITS_MODELS: torque, ...) and the lag-aware bound's "
          "servo model (envs.dynamics.SERVO_MODELS: lag, lagdiag, lagonly; docs/lag_bounds.md), and rows "
-         "models, stacked in order (fov: keep the features in the image, envs.fov; dist: keep the links off "
+         "models, stacked in order (fov: keep the features in the image, envs.fov; fovr: the same, robust to "
+         "depth errors, latency and over-estimated accelerations; dist: keep the links off "
          "the obstacle scene's table and wall, envs.distance; --obstacles reports the penetrations; "
          "docs/rows.md). Penetrating (--obstacles): episodes whose closest link-obstacle signed distance over "
          "steps 0..T was below 0 (envs.distance.clearance_model; deepest in mm)."]
