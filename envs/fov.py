@@ -112,6 +112,14 @@ def _check_options(margin: float, gain: float, integration: str, rho_min: float 
     raise QpjaxError(f"field-of-view depth must be finite and >= 0 (0 = off), got {depth!r}")
 
 
+def _num(name: str, x) -> float:
+  """A numeric option as a float (`QpjaxError` if it is not a number)."""
+  try:
+    return float(x)
+  except (TypeError, ValueError):
+    raise QpjaxError(f"field-of-view {name} must be a number, got {x!r}") from None
+
+
 def _check_scene(scene: ibvs.IbvsScene, margin: float) -> None:
   """The options against a scene (`fov_rows`): the "image" interface, a margin below half the image."""
   if scene.interface != "image":
@@ -140,8 +148,8 @@ def fov_rows(scene: ibvs.IbvsScene, s: jax.Array, A: jax.Array, h, qd_prev=None,
     QpjaxError: a scene without the "image" interface, a margin outside [0, min(W, H) / 2), a gain <= 0, an
       unknown integration, bad robust options (`_check_options`), a missing qd_prev.
   """
-  margin, gain, rho_min, brake, slow, zone, depth = (float(x) for x in (margin, gain, rho_min, brake, slow, zone,
-                                                                        depth))
+  margin, gain, rho_min, brake, slow, zone, depth = (_num(n, x) for n, x in zip(
+      ("margin", "gain", "rho_min", "brake", "slow", "zone", "depth"), (margin, gain, rho_min, brake, slow, zone, depth)))
   _check_options(margin, gain, integration, rho_min, latency, brake, slow, zone, depth)
   _check_scene(scene, margin)
   robust = rho_min < 1 or latency or brake > 0 or slow < 1 or depth > 0
@@ -233,12 +241,12 @@ def fov_model(margin: float = DEFAULT_MARGIN, gain: float = DEFAULT_GAIN, integr
   A, h, qd_prev, ...)` with these options (the rows use the measured features, not the observation; the robust
   options ``rho_min``, ``latency``, ``brake``, ``slow``, ``zone``, ``merge`` as `fov_rows`). Checked here and
   again against each scene's image size."""
-  margin, gain = float(margin), float(gain)
+  margin, gain = _num("margin", margin), _num("gain", gain)
   bad = sorted(set(robust) - set(ROBUST_KEYS))
   if bad:
     raise QpjaxError(f"fov_model: unknown options {bad}; known: margin, gain, integration, {', '.join(ROBUST_KEYS)}")
   opts = {kk: v for kk, v in robust.items() if kk != "merge"}
-  _check_options(margin, gain, integration, **{kk: (float(v) if kk != "latency" else v) for kk, v in opts.items()})
+  _check_options(margin, gain, integration, **{kk: (_num(kk, v) if kk != "latency" else v) for kk, v in opts.items()})
   return lambda scene, obs, s, A, h, qd_prev: fov_rows(scene, s, A, h, qd_prev, margin, gain, integration, obs=obs,
                                                        **robust)
 

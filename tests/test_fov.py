@@ -228,7 +228,7 @@ def test_robust_errors(scene):
   for kw, match in ((dict(rho_min=0.0), "rho_min"), (dict(rho_min=1.5), "rho_min"), (dict(latency=1), "latency"),
                     (dict(brake=-1.0), "brake"), (dict(slow=0.0), "slow"), (dict(slow=0.5), "zone"),
                     (dict(depth=-0.1), "depth"), (dict(depth=float("nan")), "depth"), (dict(merge="yes"), "merge"),
-                    (dict(gamma=1.0), "unknown options")):
+                    (dict(brake="hard"), "brake must be a number"), (dict(gamma=1.0), "unknown options")):
     with pytest.raises(QpjaxError, match=match):
       fov.fov_model(**kw)(scene, obs, obs.s, A, 0.01, qd_prev)
   with pytest.raises(QpjaxError, match="unknown options"):
