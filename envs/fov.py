@@ -238,13 +238,16 @@ ROBUST_KEYS = ("rho_min", "latency", "brake", "slow", "zone", "depth", "merge")
 
 def fov_model(margin: float = DEFAULT_MARGIN, gain: float = DEFAULT_GAIN, integration: str = "both", **robust):
   """A `envs.runner.run_episode` ``rows_model``: `(scene, obs, s_used, A, h, qd_prev) -> fov_rows(scene, s_used,
-  A, h, qd_prev, ...)` with these options (the rows use the measured features, not the observation; the robust
-  options ``rho_min``, ``latency``, ``brake``, ``slow``, ``zone``, ``merge`` as `fov_rows`). Checked here and
-  again against each scene's image size."""
+  A, h, qd_prev, ...)` with these options (the rows use the measured features, not the observation's; the
+  ``depth`` option uses its kinematics for A's rotational part; the robust options ``rho_min``, ``latency``,
+  ``brake``, ``slow``, ``zone``, ``depth``, ``merge`` as `fov_rows`). Checked here and again against each
+  scene's image size."""
   margin, gain = _num("margin", margin), _num("gain", gain)
   bad = sorted(set(robust) - set(ROBUST_KEYS))
   if bad:
     raise QpjaxError(f"fov_model: unknown options {bad}; known: margin, gain, integration, {', '.join(ROBUST_KEYS)}")
+  if not isinstance(robust.get("merge", False), (bool, np.bool_)):
+    raise QpjaxError(f"field-of-view merge must be a bool, got {robust['merge']!r}")
   opts = {kk: v for kk, v in robust.items() if kk != "merge"}
   _check_options(margin, gain, integration, **{kk: (_num(kk, v) if kk != "latency" else v) for kk, v in opts.items()})
   return lambda scene, obs, s, A, h, qd_prev: fov_rows(scene, s, A, h, qd_prev, margin, gain, integration, obs=obs,
