@@ -93,8 +93,12 @@ def describe(code: dict | None) -> str:
 
 def caption(fig, text: str, fontsize: float = 5.0) -> None:
   """Small grey provenance line at the bottom left of a matplotlib figure (leaves room for it)."""
+  import textwrap
   fig.subplots_adjust(bottom=min(0.4, fig.subplotpars.bottom + 0.07))
-  fig.text(0.005, 0.005, text, fontsize=fontsize, color="0.45", ha="left", va="bottom", wrap=True)
+  # wrapped here by character count (~0.55 em per character): matplotlib's wrap=True measures the text word by
+  # word at every draw, ~0.2 s per figure for a command line
+  width = max(20, int(fig.get_figwidth() * 72.0 / (0.55 * fontsize)))
+  fig.text(0.005, 0.005, textwrap.fill(text, width), fontsize=fontsize, color="0.45", ha="left", va="bottom")
 
 
 def png_metadata(text: str) -> dict:
