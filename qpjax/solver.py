@@ -60,7 +60,8 @@ iteration runs under `stop_gradient` and only decides the face; the output is th
 proximal face solve, :math:`x_F = -(H_{FF} + \varepsilon D_F^2)^{-1}(c_F + H_{FB} x_B -
 \varepsilon D_F^2 \bar x_F)`, x_B = the bound values, written in differentiable JAX, so
 `jax.jvp`, `jax.jacfwd` and `jax.grad` differentiate the closed form itself (one form, the
-one that runs).
+one that runs); its SPD solves carry the derivative of a linear solve, with the same factor
+(`qpjax._linalg.spd_solve`), not that of the factorisation's operations.
 
 References:
   D. Goldfarb, A. Idnani, "A numerically stable dual method for solving strictly
