@@ -601,7 +601,7 @@ class Programs:
 
     import qpjax
     from envs import distance, runner, sampling, sharding
-    self.args, self.needed = args, needed
+    self.args = args
     clearance = distance.clearance_model() if args.obstacles else None
     self.mesh = sharding.episode_mesh()
     self.B = sharding.padded_size(args.chunk, self.mesh)

@@ -154,8 +154,9 @@ def chol_solve(factor, r, barriers=True):
 def spd_solve(G, r):
   r"""Solve :math:`G y = r` for small SPD G (k, k, *bs), r (k, *bs) by one unrolled Cholesky
   factorisation, differentiated as a linear solve: :math:`\dot y = G^{-1}(\dot r - \dot G y)`
-  with the same factor (a derivative through the factorisation's own operations would be a
-  program several times larger, for the same numbers)."""
+  with the same factor (the derivative through the factorisation's own operations gives the
+  same numbers from a larger program: measured for `solve_box_lsq`'s jvp, 6,022 -> 5,222
+  StableHLO lines and 5.8 -> 3.9 s of compile, docs/compile_times.md)."""
   return chol_solve(chol_factor(G, False), r, False)
 
 
