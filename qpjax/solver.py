@@ -447,10 +447,11 @@ def _to_leading(v):
   return jnp.moveaxis(v, -1, 0)
 
 
-# Batches run in stages: every problem for STAGES[0] iterations, then only the problems not
-# yet converged, gathered into a batch of 1/STAGES[k][1] of the size, up to STAGES[k][0]
-# iterations, and so on (a stage whose problems do not fit runs on the whole batch). The
-# cost follows the mean iteration count instead of the slowest problem's.
+# Batches run in stages: every problem for STAGES[0] iterations, then, stage by stage, the
+# problems not yet converged, gathered STAGES[k][1] times fewer at a time, up to STAGES[k][0]
+# iterations (in rounds: a stage whose problems do not fit in one gathered batch takes the
+# next ones until none is left). The cost follows the mean iteration count instead of the
+# slowest problem's, and each stage is one copy of the iteration in the program.
 STAGES = ((4, 1), (8, 2), (16, 8), (48, 32), (None, 256))
 _MIN_STAGED = 2048  # smaller batches run in one stage
 
@@ -487,20 +488,18 @@ def _staged(args, iters: int, chunk, warm: bool):
   for cap_it, frac in stages[1:]:
     k = min(iters, cap_it or iters)
     cap = -(-size // frac)
+    todo = lambda s, k=k: ~s.conv & (s.it < k)
 
-    def part(tol, s, k=k, cap=cap):
-      todo = ~s.conv & (s.it < iters)
-      idx = jnp.nonzero(todo, size=cap, fill_value=size)[0]
+    def round_(s, k=k, cap=cap, todo=todo):
+      """The next `cap` problems not converged and below k iterations, run to k (or converged); each
+      round takes them out of `todo`, so a stage ends after at most ceil(count / cap) rounds."""
+      idx = jnp.nonzero(todo(s), size=cap, fill_value=size)[0]
       take = lambda v: jnp.take(v, idx, axis=0, mode="clip")
       sub = jax.tree.map(take, (clean, tol, s))
       s_sub = _chunked(lambda a, t, s0: _run(prob(a), t, s0, k), sub, chunk)
       return jax.tree.map(lambda v, u: v.at[idx].set(u, mode="drop"), s, s_sub)
 
-    def whole(tol, s, k=k):
-      return _chunked(lambda a, t, s0: _run(prob(a), t, s0, k), (clean, tol, s), chunk)
-
-    count = jnp.sum(~s.conv & (s.it < iters))
-    s = jax.lax.cond(count <= cap, part, whole, tol, s)
+    s = jax.lax.while_loop(lambda s, todo=todo: jnp.any(todo(s)), round_, s)
   return _chunked(lambda a, s0: _output(prob(a), a[2], a[3], s0, a[7], a[8]), (clean, s), chunk)
 
 
