@@ -88,7 +88,7 @@ from qpjax import _linalg as la
 from qpjax.errors import QpjaxError
 from qpjax.numerics import fits_exactly
 
-DEFAULT_EPS = 1e-12
+DEFAULT_EPS = 1e-10  # the floor 1e-12 cycles on rare degenerate problems (tests/test_solver.py)
 EPS_FLOOR = {"float64": 1e-12, "float32": 1e-5}
 EPS_MAX = {"float64": 1e-8, "float32": 1e-4}
 CENTRE_WEIGHT = {"float64": 1e-8, "float32": 3e-4}  # ~ sqrt(machine eps)
@@ -579,9 +579,11 @@ def solve_box_lsq(A, b, lo, hi, weights=None, eps=DEFAULT_EPS, iters: int = DEFA
     b: (m,) desired task value.
     lo, hi: (n,) bounds; +-inf allowed (no bound); an inverted box is taken as lo.
     weights: optional (m,) diagonal task weights W (default identity).
-    eps: the proximal weight, relative to each column's ||W a_j||^2 (default 1e-12, the
-      float64 floor): a numerical device that does not move the answer (it is refined
-      away). 0 means the dtype's floor `EPS_FLOOR` (float64 1e-12, float32 1e-5; smaller
+    eps: the proximal weight, relative to each column's ||W a_j||^2 (default 1e-10): a
+      numerical device that does not move the answer (it is refined away). At the float64
+      floor 1e-12 the iteration can cycle on degenerate problems (a face of minimisers with
+      f* = 0, every multiplier 0 at the optimum; measured on 2 in 10,000 problems of the
+      tiny-lever family) until the iteration cap. 0 means the dtype's floor `EPS_FLOOR` (float64 1e-12, float32 1e-5; smaller
       values are raised to it); values above `EPS_MAX` (float64 1e-8, float32 1e-4: a
       larger weight makes the refinement creep along ill-conditioned directions) raise
       `QpjaxError`.

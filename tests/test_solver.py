@@ -8,7 +8,7 @@ import pytest
 import qpjax
 from qpjax import _linalg as la
 from qpjax import solver
-from tests._problems import (FAMILIES, duality_gap, exact_optimum, make_families, objective,
+from tests._problems import (FAMILIES, duality_gap, exact_optimum, make_families, make_problems, objective,
                              objective_error, scale_of)
 
 PER_FAMILY = 500  # 8 families -> 4,000 problems
@@ -74,6 +74,25 @@ def test_exact_on_every_family(problems, solved):
   assert np.all(x[info.at_lower] == lo[info.at_lower])
   assert np.all(x[info.at_upper] == hi[info.at_upper])
   assert not np.any(info.at_lower & info.at_upper)
+
+
+# Degenerate tiny-lever problems (m = 2 < n = 7, f* = 0: a whole face of minimisers, every multiplier 0 at the
+# optimum) on which the iteration cycled until its cap at eps = 1e-12, the float64 floor and the former default
+# (objective up to 8e-10 f(0) where f* = 0); found on 40,960 fresh lever problems (seeds 11 and 12).
+CYCLED = {11: (854, 7376), 12: (3210, 10648, 12055, 32516)}
+
+
+def test_degenerate_problems_converge_at_the_default_eps():
+  parts = []
+  for seed, idx in CYCLED.items():
+    P = make_problems(np.random.default_rng(seed), max(idx) + 1, "lever")
+    parts.append([v[list(idx)] for v in P])
+  A, b, lo, hi = (np.concatenate(p) for p in zip(*parts))
+  _, f_ref = exact_optimum(A, b, lo, hi)
+  x, info = jax.jit(jax.vmap(lambda *a: qpjax.solve_box_lsq(*a)))(A, b, lo, hi)
+  assert np.all(np.asarray(info.converged)), np.asarray(info.iterations)
+  err = objective_error(A, b, np.asarray(x), f_ref)
+  assert np.all(err <= TOL), err
 
 
 @pytest.mark.parametrize("eps", [0.0, 1e-10, 1e-8])
@@ -144,7 +163,9 @@ def test_float32_accuracy(problems):
 
 def test_warm_start_from_the_solution(problems, solved, solve64):
   """A warm start from the answer's own active set converges at once (at most one
-  proximal refinement) to an optimum as good: the warm start changes the iterations."""
+  proximal refinement, on more than 98 % of the problems) to an optimum as good: the warm start
+  changes the iterations. The few ill-conditioned faces need more refinements (each gains a
+  factor eps / (s^2 + eps) along a singular value s): at most 5 at the default eps (4 at 1e-12)."""
   n = len(problems[0]) // 2
   A, b, lo, hi = (v[:n] for v in problems[:4])
   x, info = solved
@@ -155,7 +176,7 @@ def test_warm_start_from_the_solution(problems, solved, solve64):
   it = np.asarray(iw.iterations)
   print(f"\nwarm start from the answer's active set: iterations mean {it.mean():.2f}, "
         f"max {it.max()} (cold: mean {info.iterations[:n].mean():.2f})")
-  assert np.mean(it <= 1) > 0.98 and it.max() <= 4
+  assert np.mean(it <= 1) > 0.98 and it.max() <= 5
   assert np.all(np.asarray(iw.converged))
 
 
