@@ -29,8 +29,12 @@ proximal-point step from the iterate (Rockafellar 1976): the final point minimis
 the final face up to :math:`(\varepsilon/(s^2 + \varepsilon))^2` per singular value s of
 :math:`\hat A_F`, so eps does not move the objective (measured: within 1e-13 of the exact
 optimum on every test family at the default eps = 1e-10). eps = 0 means the smallest
-value the dtype honours (`EPS_FLOOR`: a Cholesky pivot of :math:`\hat H_{FF} + \varepsilon I`
-must stay above rounding); eps > `EPS_MAX` raises (use ``damping`` to damp on purpose).
+value the solver honours (`EPS_FLOOR`; smaller values are raised to it): in float32 a
+Cholesky pivot of :math:`\hat H_{FF} + \varepsilon I` must stay above rounding; in float64
+a smaller weight lets the dual iteration cycle on degenerate problems (a face of minimisers
+with f* = 0, every multiplier 0 at the optimum: of 40,960 tiny-lever problems 6 ended outside
+1e-9 of the optimal objective at 1e-12, 4 at 1e-11, none at 1e-10; docs/bench_solver.md). eps > `EPS_MAX`
+raises (use ``damping`` to damp on purpose).
 
 **Which minimiser.** When A is rank deficient the minimiser is not unique. The proximal
 centre of the iteration is :math:`\bar z = z_c`, the Euclidean least-norm least-squares
@@ -88,8 +92,8 @@ from qpjax import _linalg as la
 from qpjax.errors import QpjaxError
 from qpjax.numerics import fits_exactly
 
-DEFAULT_EPS = 1e-10  # the floor 1e-12 cycles on rare degenerate problems (tests/test_solver.py)
-EPS_FLOOR = {"float64": 1e-12, "float32": 1e-5}
+EPS_FLOOR = {"float64": 1e-10, "float32": 1e-5}
+DEFAULT_EPS = EPS_FLOOR["float64"]  # below it, rare degenerate problems cycle (tests/test_solver.py)
 EPS_MAX = {"float64": 1e-8, "float32": 1e-4}
 CENTRE_WEIGHT = {"float64": 1e-8, "float32": 3e-4}  # ~ sqrt(machine eps)
 DEFAULT_ITERS = 150
@@ -580,13 +584,11 @@ def solve_box_lsq(A, b, lo, hi, weights=None, eps=DEFAULT_EPS, iters: int = DEFA
     lo, hi: (n,) bounds; +-inf allowed (no bound); an inverted box is taken as lo.
     weights: optional (m,) diagonal task weights W (default identity).
     eps: the proximal weight, relative to each column's ||W a_j||^2 (default 1e-10): a
-      numerical device that does not move the answer (it is refined away). At the float64
-      floor 1e-12 the iteration can cycle on degenerate problems (a face of minimisers with
-      f* = 0, every multiplier 0 at the optimum; measured on 2 in 10,000 problems of the
-      tiny-lever family) until the iteration cap. 0 means the dtype's floor `EPS_FLOOR` (float64 1e-12, float32 1e-5; smaller
-      values are raised to it); values above `EPS_MAX` (float64 1e-8, float32 1e-4: a
-      larger weight makes the refinement creep along ill-conditioned directions) raise
-      `QpjaxError`.
+      numerical device that does not move the answer (it is refined away). 0 means the
+      floor `EPS_FLOOR` (float64 1e-10, float32 1e-5; smaller values are raised to it:
+      below 1e-10 the float64 iteration can cycle on degenerate problems, module
+      docstring); values above `EPS_MAX` (float64 1e-8, float32 1e-4: a larger weight
+      makes the refinement creep along ill-conditioned directions) raise `QpjaxError`.
     iters: static cap on the iterations (default 150); the loop stops earlier when every
       problem is converged. A cold start needs about one iteration per active bound, and
       one more for the proximal refinement; a warm start from the right set needs one.

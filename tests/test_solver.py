@@ -77,22 +77,25 @@ def test_exact_on_every_family(problems, solved):
 
 
 # Degenerate tiny-lever problems (m = 2 < n = 7, f* = 0: a whole face of minimisers, every multiplier 0 at the
-# optimum) on which the iteration cycled until its cap at eps = 1e-12, the float64 floor and the former default
+# optimum) on which the iteration cycled until its cap at eps = 1e-12, the former float64 floor and default
 # (objective up to 8e-10 f(0) where f* = 0); found on 40,960 fresh lever problems (seeds 11 and 12).
 CYCLED = {11: (854, 7376), 12: (3210, 10648, 12055, 32516)}
 
 
-def test_degenerate_problems_converge_at_the_default_eps():
+def test_degenerate_problems_converge_at_the_default_eps_and_eps_zero():
   parts = []
   for seed, idx in CYCLED.items():
     P = make_problems(np.random.default_rng(seed), max(idx) + 1, "lever")
     parts.append([v[list(idx)] for v in P])
   A, b, lo, hi = (np.concatenate(p) for p in zip(*parts))
   _, f_ref = exact_optimum(A, b, lo, hi)
-  x, info = jax.jit(jax.vmap(lambda *a: qpjax.solve_box_lsq(*a)))(A, b, lo, hi)
-  assert np.all(np.asarray(info.converged)), np.asarray(info.iterations)
-  err = objective_error(A, b, np.asarray(x), f_ref)
-  assert np.all(err <= TOL), err
+  f = jax.jit(jax.vmap(lambda A, b, lo, hi, eps: qpjax.solve_box_lsq(A, b, lo, hi, eps=eps),
+                       in_axes=(0, 0, 0, 0, None)))
+  for eps in (solver.DEFAULT_EPS, 0.0):
+    x, info = f(A, b, lo, hi, eps)
+    assert np.all(np.asarray(info.converged)), (eps, np.asarray(info.iterations))
+    err = objective_error(A, b, np.asarray(x), f_ref)
+    assert np.all(err <= TOL), (eps, err)
 
 
 @pytest.mark.parametrize("eps", [0.0, 1e-10, 1e-8])
