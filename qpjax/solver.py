@@ -27,14 +27,15 @@ answer).
 strictly convex for any A (rank deficient, zero columns), and the answer is refined by a
 proximal-point step from the iterate (Rockafellar 1976): the final point minimises f on
 the final face up to :math:`(\varepsilon/(s^2 + \varepsilon))^2` per singular value s of
-:math:`\hat A_F`, so eps does not move the objective (measured: within 1e-13 of the exact
-optimum on every test family at the default eps = 1e-10). eps = 0 means the smallest
+:math:`\hat A_F`, so eps does not move the objective (measured at the default eps = 1e-10 on
+73,728 fresh problems of the test families: within 1.5e-10 of the exact optimum's objective,
+relative, but for one consistent ill-conditioned problem at 2e-8). eps = 0 means the smallest
 value the solver honours (`EPS_FLOOR`; smaller values are raised to it): in float32 a
 Cholesky pivot of :math:`\hat H_{FF} + \varepsilon I` must stay above rounding; in float64
 a smaller weight lets the dual iteration cycle on degenerate problems (a face of minimisers
 with f* = 0, every multiplier 0 at the optimum: of 40,960 tiny-lever problems 6 ended outside
-1e-9 of the optimal objective at 1e-12, 4 at 1e-11, none at 1e-10; docs/bench_solver.md). eps > `EPS_MAX`
-raises (use ``damping`` to damp on purpose).
+1e-9 of the optimal objective at 1e-12, 4 at 1e-11, none at 1e-10; docs/bench_solver.md).
+eps > `EPS_MAX` raises (use ``damping`` to damp on purpose).
 
 **Which minimiser.** When A is rank deficient the minimiser is not unique. The proximal
 centre of the iteration is :math:`\bar z = z_c`, the Euclidean least-norm least-squares
