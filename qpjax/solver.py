@@ -27,15 +27,19 @@ answer).
 strictly convex for any A (rank deficient, zero columns), and the answer is refined by a
 proximal-point step from the iterate (Rockafellar 1976): the final point minimises f on
 the final face up to :math:`(\varepsilon/(s^2 + \varepsilon))^2` per singular value s of
-:math:`\hat A_F`, so eps does not move the objective (measured at the default eps = 1e-10 on
-73,728 fresh problems of the test families: within 1.5e-10 of the exact optimum's objective,
-relative, but for one consistent ill-conditioned problem at 2e-8). eps = 0 means the smallest
-value the solver honours (`EPS_FLOOR`; smaller values are raised to it): in float32 a
-Cholesky pivot of :math:`\hat H_{FF} + \varepsilon I` must stay above rounding; in float64
-a smaller weight lets the dual iteration cycle on degenerate problems (a face of minimisers
-with f* = 0, every multiplier 0 at the optimum: of 40,960 tiny-lever problems 6 ended outside
-1e-9 of the optimal objective at 1e-12, 4 at 1e-11, none at 1e-10; docs/bench_solver.md).
-eps > `EPS_MAX` raises (use ``damping`` to damp on purpose).
+:math:`\hat A_F`, so eps does not move the objective (measured at the default eps on 155,648
+fresh problems of the test families: within 1e-10 of the exact optimum's objective, relative,
+but for one consistent ill-conditioned problem at 2e-8 and one degenerate problem at 4e-3, below).
+eps = 0 means the smallest value the solver honours (`EPS_FLOOR`; smaller values are raised
+to it): a Cholesky pivot of :math:`\hat H_{FF} + \varepsilon I` must stay above rounding.
+A problem not converged after `STALL_ITERS` iterations goes on with the weight raised to
+`STALL_EPS` (float64 1e-10): at 1e-12 the dual iteration can cycle on degenerate problems (a
+face of minimisers with f* = 0, every multiplier 0 at the optimum, below the rounding level of
+F), while a constant 1e-10 makes the refinement creep on ill-conditioned ones (rate s^2 / eps;
+docs/bench_solver.md). Of 40,960 tiny-lever problems 7 did not converge at a constant 1e-12,
+1 with the raise; of 32,768 benchmark problems (experiments/bench_solver.py) 42 ill-conditioned
+ones did not at a constant 1e-10, none with it. There is no anti-cycling rule. eps > `EPS_MAX`
+raises (use ``damping`` to damp on purpose).
 
 **Which minimiser.** When A is rank deficient the minimiser is not unique. The proximal
 centre of the iteration is :math:`\bar z = z_c`, the Euclidean least-norm least-squares
@@ -93,8 +97,13 @@ from qpjax import _linalg as la
 from qpjax.errors import QpjaxError
 from qpjax.numerics import fits_exactly
 
-EPS_FLOOR = {"float64": 1e-10, "float32": 1e-5}
-DEFAULT_EPS = EPS_FLOOR["float64"]  # below it, rare degenerate problems cycle (tests/test_solver.py)
+EPS_FLOOR = {"float64": 1e-12, "float32": 1e-5}
+DEFAULT_EPS = EPS_FLOOR["float64"]
+# A problem not converged after STALL_ITERS iterations goes on with the proximal weight raised to
+# STALL_EPS: at 1e-12 the float64 dual iteration can cycle on degenerate problems, at 1e-10 the
+# refinement creeps on ill-conditioned ones (tests/test_solver.py, docs/bench_solver.md).
+STALL_ITERS = 40
+STALL_EPS = {"float64": 1e-10, "float32": 0.0}
 EPS_MAX = {"float64": 1e-8, "float32": 1e-4}
 CENTRE_WEIGHT = {"float64": 1e-8, "float32": 3e-4}  # ~ sqrt(machine eps)
 DEFAULT_ITERS = 150
@@ -243,10 +252,10 @@ def _kkt(p: _Problem, tol: _Tol, z, F, wl, wu):
   return lam, droppable, neg, vlo, vhi
 
 
-def _tests(p: _Problem, tol: _Tol, z, F, r, zbar, wl, wu, tl, tu):
+def _tests(p: _Problem, tol: _Tol, z, F, r, zbar, wl, wu, tl, tu, mu):
   r"""(opt, certified, f) of a state (see `_State`).
 
-  conv certifies the answer by weak duality: with g = F - eps (z - zbar) the gradient of
+  conv certifies the answer by weak duality: with g = F - mu (z - zbar) the gradient of
   f itself, every z in the box satisfies
 
   .. math::
@@ -263,7 +272,7 @@ def _tests(p: _Problem, tol: _Tol, z, F, r, zbar, wl, wu, tl, tu):
   w = jnp.where
   _, _, neg, vlo, vhi = _kkt(p, tol, z, F, wl, wu)
   opt = ~la.vany(neg | vlo | vhi | tl | tu)
-  g = F - la.bcast(p.eps, z) * (z - zbar)
+  g = F - la.bcast(mu, z) * (z - zbar)
   term = w(jnp.abs(g) <= tol.dtol, 0.0,
            jnp.maximum(w(g > 0, g * (z - p.lo), g * (z - p.hi)), 0.0))
   f = 0.5 * (la.dot(r, r) + la.dot(p.damp * z, z))
@@ -279,6 +288,13 @@ def _needs_settling(dtype) -> bool:
   return jnp.dtype(dtype).itemsize < 8
 
 
+def _weight(p: _Problem, it):
+  """The proximal weight of iteration `it` (0-based; -1: the initial state): eps, raised to
+  `STALL_EPS` from iteration `STALL_ITERS` on."""
+  return jnp.where(it >= STALL_ITERS, jnp.maximum(p.eps, STALL_EPS[jnp.dtype(p.eps.dtype).name]),
+                   p.eps)
+
+
 def _step(p: _Problem, tol: _Tol, s: _State, run) -> _State:
   """One iteration, one face solve: a proximal refinement (centre <- z, same working set)
   when z solves the proximal model but not the problem; else a primal-dual active-set step
@@ -290,7 +306,12 @@ def _step(p: _Problem, tol: _Tol, s: _State, run) -> _State:
   # Materialisation points for a batch; one problem is better served by XLA's own fusion
   # (its duplicated work is a few (n,) vector operations; fewer kernels).
   bar = lambda tree: la.barrier(tree, s.z.ndim > 1)
-  lam, droppable, neg, vlo, vhi = _kkt(p, tol, s.z, s.F, s.wl, s.wu)
+  # F is the gradient of the proximal model at the weight of the step that made it; this step's
+  # weight mu may be larger (`_weight`): the same gradient g of f, the model's at mu.
+  g = s.F - e(_weight(p, s.it - 1)) * (s.z - s.zbar)  # the gradient of f at z
+  mu = _weight(p, s.it)
+  F_cur = g + e(mu) * (s.z - s.zbar)
+  lam, droppable, neg, vlo, vhi = _kkt(p, tol, s.z, F_cur, s.wl, s.wu)
   vv = vlo | vhi
   viol = w(vlo, p.lo - s.z, w(vhi, s.z - p.hi, 0.0))
   has_tgt = la.vany(s.tl | s.tu)
@@ -302,7 +323,7 @@ def _step(p: _Problem, tol: _Tol, s: _State, run) -> _State:
   mode_drop = dual & ~has_tgt & has_neg
   pick = la.first_max(viol, vv)
   # primal-dual active set: y = z - F / H_ii (H_ii = 1 for a nonzero column)
-  y = s.z - s.F / (la.diag(p.H) + e(p.eps))
+  y = s.z - F_cur / (la.diag(p.H) + e(mu))
   pl = p.eq | (y < p.lo)
   pu = ~pl & (y > p.hi)
   tl = w(e(has_tgt), s.tl, pick & vlo) & e(mode_tgt)
@@ -314,11 +335,10 @@ def _step(p: _Problem, tol: _Tol, s: _State, run) -> _State:
   zbar = w(e(refine), s.z, s.zbar)
   lam, droppable, tl, tu, fl, fu, mode_tgt, zbar = bar(
       (lam, droppable, tl, tu, fl, fu, mode_tgt, zbar))
-  g = s.F - e(p.eps) * (s.z - s.zbar)  # the gradient of f at z
-  z_new = bar(_face_solve(p, jnp.broadcast_to(e(p.eps), s.z.shape), zbar, fl | fu,
-                                 w(fl, p.lo, p.hi), s.z, g))
+  z_new = bar(_face_solve(p, jnp.broadcast_to(e(mu), s.z.shape), zbar, fl | fu,
+                          w(fl, p.lo, p.hi), s.z, g))
   r_new = _residual_z(p, z_new)
-  F_new = bar(_grad(p, z_new, r_new) + e(p.eps) * (z_new - zbar))
+  F_new = bar(_grad(p, z_new, r_new) + e(mu) * (z_new - zbar))
 
   # Ratio test on the multipliers of the working set along the Newton path (dual steps).
   lam_new = w(s.wl, F_new, w(s.wu, -F_new, 0.0))
@@ -331,7 +351,7 @@ def _step(p: _Problem, tol: _Tol, s: _State, run) -> _State:
   blocker = la.first_max(-ratio, blocks)
   t, partial, full, blocker = bar((t, partial, full, blocker))
   z = w(e(full), z_new, s.z + e(t) * (z_new - s.z))
-  F = w(e(full), F_new, s.F + e(t) * (F_new - s.F))
+  F = w(e(full), F_new, F_cur + e(t) * (F_new - F_cur))
   r = w(la.bcast(full, s.r), r_new, s.r + la.bcast(t, s.r) * (r_new - s.r))
   nb = ~(blocker & e(partial))
   wl = w(e(full), fl, s.wl & nb)
@@ -339,7 +359,9 @@ def _step(p: _Problem, tol: _Tol, s: _State, run) -> _State:
   tl = w(e(run), tl & ~e(full), s.tl)
   tu = w(e(run), tu & ~e(full), s.tu)
   z, F, r, wl, wu, tl, tu = bar((z, F, r, wl, wu, tl, tu))
-  opt, certified, f = _tests(p, tol, z, F, r, zbar, wl, wu, tl, tu)
+  # a problem that does not run keeps its state, F at its own weight
+  F = w(e(run), F, s.F)
+  opt, certified, f = _tests(p, tol, z, F, r, zbar, wl, wu, tl, tu, w(run, mu, _weight(p, s.it - 1)))
   if _needs_settling(z.dtype):  # converged: certified after a refinement that no longer makes progress
     f_old = 0.5 * (la.dot(s.r, s.r) + la.dot(p.damp * s.z, s.z))
     certified = certified & refine & (f >= 0.5 * f_old)
@@ -389,7 +411,7 @@ def _init(A, b, lo, hi, w, eps, damping, al, au, warm: bool = True):
   dtol = TOL_FACTOR * meps * (e(sig * (sig * zscale + bnorm)) + p.damp * zbox)
   tol = _Tol(TOL_FACTOR * meps * scale, dtol, jnp.full(scale.shape, TOL_GAP[jnp.dtype(dt).name], dt))
   fz = jnp.zeros_like(wl0)
-  opt, conv, _ = _tests(p, tol, z0, F0, r0, zc, wl0, wu0, fz, fz)
+  opt, conv, _ = _tests(p, tol, z0, F0, r0, zc, wl0, wu0, fz, fz, p.eps)
   if _needs_settling(z0.dtype):
     conv = jnp.zeros_like(conv)
   s = _State(z0, F0, r0, zc, wl0, wu0, fz, fz, jnp.zeros(opt.shape, jnp.int32), opt, conv)
@@ -584,11 +606,11 @@ def solve_box_lsq(A, b, lo, hi, weights=None, eps=DEFAULT_EPS, iters: int = DEFA
     b: (m,) desired task value.
     lo, hi: (n,) bounds; +-inf allowed (no bound); an inverted box is taken as lo.
     weights: optional (m,) diagonal task weights W (default identity).
-    eps: the proximal weight, relative to each column's ||W a_j||^2 (default 1e-10): a
+    eps: the proximal weight, relative to each column's ||W a_j||^2 (default 1e-12): a
       numerical device that does not move the answer (it is refined away). 0 means the
-      floor `EPS_FLOOR` (float64 1e-10, float32 1e-5; smaller values are raised to it:
-      below 1e-10 the float64 iteration can cycle on degenerate problems, module
-      docstring); values above `EPS_MAX` (float64 1e-8, float32 1e-4: a larger weight
+      floor `EPS_FLOOR` (float64 1e-12, float32 1e-5; smaller values are raised to it);
+      after `STALL_ITERS` iterations an unconverged problem goes on at max(eps,
+      `STALL_EPS`) (module docstring); values above `EPS_MAX` (float64 1e-8, float32 1e-4: a larger weight
       makes the refinement creep along ill-conditioned directions) raise `QpjaxError`.
     iters: static cap on the iterations (default 150); the loop stops earlier when every
       problem is converged. A cold start needs about one iteration per active bound, and

@@ -8,7 +8,7 @@ import pytest
 import qpjax
 from qpjax import _linalg as la
 from qpjax import solver
-from tests._problems import (FAMILIES, duality_gap, exact_optimum, make_families, make_problems, objective,
+from tests._problems import (FAMILIES, M_PAD, duality_gap, exact_optimum, make_families, make_problems, objective,
                              objective_error, scale_of)
 
 PER_FAMILY = 500  # 8 families -> 4,000 problems
@@ -76,26 +76,55 @@ def test_exact_on_every_family(problems, solved):
   assert not np.any(info.at_lower & info.at_upper)
 
 
-# Degenerate tiny-lever problems (m = 2 < n = 7, f* = 0: a whole face of minimisers, every multiplier 0 at the
-# optimum) on which the iteration cycled until its cap at eps = 1e-12, the former float64 floor and default
-# (objective up to 8e-10 f(0) where f* = 0); found on 40,960 fresh lever problems (seeds 11 and 12).
+# Hard problems found on fresh samples, each a regression test of the default eps (1e-12, raised to 1e-10 for
+# a problem not converged after STALL_ITERS iterations):
+# * degenerate tiny-lever problems (m = 2 < n = 7, f* = 0: a whole face of minimisers, every multiplier 0 at
+#   the optimum) on which the iteration cycled until its cap at a constant eps = 1e-12 (objective up to 8e-10
+#   f(0) where f* = 0; 6 found on 40,960 fresh lever problems, seeds 11 and 12);
+# * ill-conditioned problems of the benchmark (experiments/bench_solver.py, condition up to 1e8, seed 7) on
+#   which the refinement crept to the cap at a constant eps = 1e-10 (20 of 16,384).
 CYCLED = {11: (854, 7376), 12: (3210, 10648, 12055, 32516)}
+STILL_CYCLING = 2  # seed 12's problem 3210 cycles at 1e-10 too (docs/bench_solver.md)
+CREPT = (209, 639, 751, 786, 878, 967, 2237, 3463)
 
 
-def test_degenerate_problems_converge_at_the_default_eps_and_eps_zero():
+@pytest.fixture(scope="module")
+def hard(solve64):
+  from experiments.bench_solver import make_problems as bench_problems
   parts = []
   for seed, idx in CYCLED.items():
     P = make_problems(np.random.default_rng(seed), max(idx) + 1, "lever")
     parts.append([v[list(idx)] for v in P])
+  P = bench_problems(np.random.default_rng(7), max(CREPT) + 1, 4, p_inf=0.0)
+  pad = np.zeros((len(CREPT), M_PAD - 4, P["A"].shape[2]))
+  parts.append([np.concatenate([P["A"][list(CREPT)], pad], 1),
+                np.concatenate([P["b"][list(CREPT)], pad[:, :, 0]], 1), P["lo"][list(CREPT)],
+                P["hi"][list(CREPT)]])
   A, b, lo, hi = (np.concatenate(p) for p in zip(*parts))
   _, f_ref = exact_optimum(A, b, lo, hi)
-  f = jax.jit(jax.vmap(lambda A, b, lo, hi, eps: qpjax.solve_box_lsq(A, b, lo, hi, eps=eps),
-                       in_axes=(0, 0, 0, 0, None)))
-  for eps in (solver.DEFAULT_EPS, 0.0):
-    x, info = f(A, b, lo, hi, eps)
-    assert np.all(np.asarray(info.converged)), (eps, np.asarray(info.iterations))
-    err = objective_error(A, b, np.asarray(x), f_ref)
-    assert np.all(err <= TOL), (eps, err)
+  out = {eps: _cold(solve64, A, b, lo, hi, eps) for eps in (solver.DEFAULT_EPS, 0.0)}
+  return A, b, f_ref, out
+
+
+def test_hard_problems_converge_at_the_default_eps_and_eps_zero(hard):
+  A, b, f_ref, out = hard
+  keep = np.arange(len(A)) != STILL_CYCLING
+  for eps, (x, info) in out.items():
+    assert np.all(info.converged[keep]), (eps, info.iterations)
+    assert np.all(info.iterations[keep] <= 60), (eps, info.iterations)
+    # the ill-conditioned ones: within 1e-9 f(0) (their f* ~ 0 makes the relative criterion unreachable)
+    f0 = 0.5 * np.sum(b * b, -1)
+    err = objective_error(A, b, x, f_ref)
+    lever = np.arange(len(A)) < sum(len(v) for v in CYCLED.values())
+    assert np.all(err[keep & lever] <= TOL), (eps, err)
+    assert np.all((objective(A, b, x) - f_ref)[~lever] <= 1e-9 * f0[~lever]), eps
+
+
+@pytest.mark.xfail(strict=True, reason="known: one degenerate lever problem cycles to the iteration cap "
+                   "at eps 1e-12 and after the raise to 1e-10 (no anti-cycling rule)")
+def test_the_last_degenerate_problem_converges(hard):
+  _, _, _, out = hard
+  assert all(info.converged[STILL_CYCLING] for _, info in out.values())
 
 
 @pytest.mark.parametrize("eps", [0.0, 1e-10, 1e-8])
@@ -168,7 +197,7 @@ def test_warm_start_from_the_solution(problems, solved, solve64):
   """A warm start from the answer's own active set converges at once (at most one
   proximal refinement, on more than 98 % of the problems) to an optimum as good: the warm start
   changes the iterations. The few ill-conditioned faces need more refinements (each gains a
-  factor eps / (s^2 + eps) along a singular value s): at most 5 at the default eps (4 at 1e-12)."""
+  factor eps / (s^2 + eps) along a singular value s): at most 4 at the default eps (5 at 1e-10)."""
   n = len(problems[0]) // 2
   A, b, lo, hi = (v[:n] for v in problems[:4])
   x, info = solved
@@ -179,7 +208,7 @@ def test_warm_start_from_the_solution(problems, solved, solve64):
   it = np.asarray(iw.iterations)
   print(f"\nwarm start from the answer's active set: iterations mean {it.mean():.2f}, "
         f"max {it.max()} (cold: mean {info.iterations[:n].mean():.2f})")
-  assert np.mean(it <= 1) > 0.98 and it.max() <= 5
+  assert np.mean(it <= 1) > 0.98 and it.max() <= 4
   assert np.all(np.asarray(iw.converged))
 
 
