@@ -27,19 +27,15 @@ answer).
 strictly convex for any A (rank deficient, zero columns), and the answer is refined by a
 proximal-point step from the iterate (Rockafellar 1976): the final point minimises f on
 the final face up to :math:`(\varepsilon/(s^2 + \varepsilon))^2` per singular value s of
-:math:`\hat A_F`, so eps does not move the objective (measured at the default eps on 155,648
-fresh problems of the test families: within 1e-10 of the exact optimum's objective, relative,
-but for one consistent ill-conditioned problem at 2e-8 and one degenerate problem at 4e-3, below).
+:math:`\hat A_F`, so eps does not move the objective (measured at the default eps = 1e-12 on
+253,952 fresh problems of the test families: within 1e-9 of the exact optimum's objective,
+relative (worst 5.6e-10), but for two ill-conditioned problems at 2e-8 and 6e-7;
+docs/bench_solver.md).
 eps = 0 means the smallest value the solver honours (`EPS_FLOOR`; smaller values are raised
-to it): a Cholesky pivot of :math:`\hat H_{FF} + \varepsilon I` must stay above rounding.
-A problem not converged after `STALL_ITERS` iterations goes on with the weight raised to
-`STALL_EPS` (float64 1e-10): at 1e-12 the dual iteration can cycle on degenerate problems (a
-face of minimisers with f* = 0, every multiplier 0 at the optimum, below the rounding level of
-F), while a constant 1e-10 makes the refinement creep on ill-conditioned ones (rate s^2 / eps;
-docs/bench_solver.md). Of 40,960 tiny-lever problems 7 did not converge at a constant 1e-12,
-1 with the raise; of 32,768 benchmark problems (experiments/bench_solver.py) 42 ill-conditioned
-ones did not at a constant 1e-10, none with it. There is no anti-cycling rule. eps > `EPS_MAX`
-raises (use ``damping`` to damp on purpose).
+to it): a Cholesky pivot of :math:`\hat H_{FF} + \varepsilon I` must stay above rounding. A
+larger eps makes the refinement creep along ill-conditioned directions (rate s^2 / eps: at
+1e-10, 42 of 32,768 benchmark problems ran to the iteration cap). eps > `EPS_MAX` raises (use
+``damping`` to damp on purpose).
 
 **Which minimiser.** When A is rank deficient the minimiser is not unique. The proximal
 centre of the iteration is :math:`\bar z = z_c`, the Euclidean least-norm least-squares
@@ -55,9 +51,14 @@ of variables fixed at a bound whose multipliers :math:`\lambda_i = \pm F_i(z) \g
 non-negative (dual feasibility), and at each iteration moves the most violated free
 variable to its bound along the exact Newton path, dropping a working-set variable when
 its multiplier reaches zero first (the dual objective increases strictly, so the
-iteration can neither cycle nor stall). Every iteration costs one Cholesky factorisation
-of the masked n x n matrix :math:`\hat H_{FF} + \varepsilon I` (unit diagonal: Jacobi
-scaling keeps the pivots O(1)), unrolled in `qpjax._linalg`.
+iteration can neither cycle nor stall). In float64 the ratio test ignores multipliers
+that stay within the dual tolerance of zero, as the optimality test does (a Harris-type
+ratio test, `_harris`): on degenerate problems (a face of minimisers with f* = 0, every
+multiplier 0 at the optimum, below the rounding level of F) blocking on their signs made the
+working set cycle to the iteration cap (7 of 40,960 tiny-lever problems; none with the
+tolerance). Every iteration costs one Cholesky factorisation of the masked n x n matrix
+:math:`\hat H_{FF} + \varepsilon I` (unit diagonal: Jacobi scaling keeps the pivots O(1)),
+unrolled in `qpjax._linalg`.
 
 At most `iters` iterations run. A converged problem (no violated bound, no negative
 multiplier) is a fixed point of the iteration, and the loop stops as soon as every
@@ -99,11 +100,6 @@ from qpjax.numerics import fits_exactly
 
 EPS_FLOOR = {"float64": 1e-12, "float32": 1e-5}
 DEFAULT_EPS = EPS_FLOOR["float64"]
-# A problem not converged after STALL_ITERS iterations goes on with the proximal weight raised to
-# STALL_EPS: at 1e-12 the float64 dual iteration can cycle on degenerate problems, at 1e-10 the
-# refinement creeps on ill-conditioned ones (tests/test_solver.py, docs/bench_solver.md).
-STALL_ITERS = 40
-STALL_EPS = {"float64": 1e-10, "float32": 0.0}
 EPS_MAX = {"float64": 1e-8, "float32": 1e-4}
 CENTRE_WEIGHT = {"float64": 1e-8, "float32": 3e-4}  # ~ sqrt(machine eps)
 DEFAULT_ITERS = 150
@@ -252,10 +248,10 @@ def _kkt(p: _Problem, tol: _Tol, z, F, wl, wu):
   return lam, droppable, neg, vlo, vhi
 
 
-def _tests(p: _Problem, tol: _Tol, z, F, r, zbar, wl, wu, tl, tu, mu):
+def _tests(p: _Problem, tol: _Tol, z, F, r, zbar, wl, wu, tl, tu):
   r"""(opt, certified, f) of a state (see `_State`).
 
-  conv certifies the answer by weak duality: with g = F - mu (z - zbar) the gradient of
+  conv certifies the answer by weak duality: with g = F - eps (z - zbar) the gradient of
   f itself, every z in the box satisfies
 
   .. math::
@@ -272,7 +268,7 @@ def _tests(p: _Problem, tol: _Tol, z, F, r, zbar, wl, wu, tl, tu, mu):
   w = jnp.where
   _, _, neg, vlo, vhi = _kkt(p, tol, z, F, wl, wu)
   opt = ~la.vany(neg | vlo | vhi | tl | tu)
-  g = F - la.bcast(mu, z) * (z - zbar)
+  g = F - la.bcast(p.eps, z) * (z - zbar)
   term = w(jnp.abs(g) <= tol.dtol, 0.0,
            jnp.maximum(w(g > 0, g * (z - p.lo), g * (z - p.hi)), 0.0))
   f = 0.5 * (la.dot(r, r) + la.dot(p.damp * z, z))
@@ -288,11 +284,13 @@ def _needs_settling(dtype) -> bool:
   return jnp.dtype(dtype).itemsize < 8
 
 
-def _weight(p: _Problem, it):
-  """The proximal weight of iteration `it` (0-based; -1: the initial state): eps, raised to
-  `STALL_EPS` from iteration `STALL_ITERS` on."""
-  return jnp.where(it >= STALL_ITERS, jnp.maximum(p.eps, STALL_EPS[jnp.dtype(p.eps.dtype).name]),
-                   p.eps)
+def _harris(dtype) -> bool:
+  """float64's ratio test ignores multipliers within dtol of zero (module docstring: the degenerate
+  problems that cycled had eps-sized multipliers, 1e-7 of dtol). float32 blocks on the sign: its eps
+  floor (1e-5) keeps such multipliers above rounding, and its dtol is large enough that ignoring
+  multipliers down to -dtol costs objective (measured: gap up to 7.6e-5 f(0) on a rank-deficient
+  problem, against 1.4e-7 with the sign test)."""
+  return jnp.dtype(dtype).itemsize >= 8
 
 
 def _step(p: _Problem, tol: _Tol, s: _State, run) -> _State:
@@ -306,12 +304,7 @@ def _step(p: _Problem, tol: _Tol, s: _State, run) -> _State:
   # Materialisation points for a batch; one problem is better served by XLA's own fusion
   # (its duplicated work is a few (n,) vector operations; fewer kernels).
   bar = lambda tree: la.barrier(tree, s.z.ndim > 1)
-  # F is the gradient of the proximal model at the weight of the step that made it; this step's
-  # weight mu may be larger (`_weight`): the same gradient g of f, the model's at mu.
-  g = s.F - e(_weight(p, s.it - 1)) * (s.z - s.zbar)  # the gradient of f at z
-  mu = _weight(p, s.it)
-  F_cur = g + e(mu) * (s.z - s.zbar)
-  lam, droppable, neg, vlo, vhi = _kkt(p, tol, s.z, F_cur, s.wl, s.wu)
+  lam, droppable, neg, vlo, vhi = _kkt(p, tol, s.z, s.F, s.wl, s.wu)
   vv = vlo | vhi
   viol = w(vlo, p.lo - s.z, w(vhi, s.z - p.hi, 0.0))
   has_tgt = la.vany(s.tl | s.tu)
@@ -323,7 +316,7 @@ def _step(p: _Problem, tol: _Tol, s: _State, run) -> _State:
   mode_drop = dual & ~has_tgt & has_neg
   pick = la.first_max(viol, vv)
   # primal-dual active set: y = z - F / H_ii (H_ii = 1 for a nonzero column)
-  y = s.z - F_cur / (la.diag(p.H) + e(mu))
+  y = s.z - s.F / (la.diag(p.H) + e(p.eps))
   pl = p.eq | (y < p.lo)
   pu = ~pl & (y > p.hi)
   tl = w(e(has_tgt), s.tl, pick & vlo) & e(mode_tgt)
@@ -335,15 +328,16 @@ def _step(p: _Problem, tol: _Tol, s: _State, run) -> _State:
   zbar = w(e(refine), s.z, s.zbar)
   lam, droppable, tl, tu, fl, fu, mode_tgt, zbar = bar(
       (lam, droppable, tl, tu, fl, fu, mode_tgt, zbar))
-  z_new = bar(_face_solve(p, jnp.broadcast_to(e(mu), s.z.shape), zbar, fl | fu,
-                          w(fl, p.lo, p.hi), s.z, g))
+  g = s.F - e(p.eps) * (s.z - s.zbar)  # the gradient of f at z
+  z_new = bar(_face_solve(p, jnp.broadcast_to(e(p.eps), s.z.shape), zbar, fl | fu,
+                                 w(fl, p.lo, p.hi), s.z, g))
   r_new = _residual_z(p, z_new)
-  F_new = bar(_grad(p, z_new, r_new) + e(mu) * (z_new - zbar))
+  F_new = bar(_grad(p, z_new, r_new) + e(p.eps) * (z_new - zbar))
 
   # Ratio test on the multipliers of the working set along the Newton path (dual steps).
   lam_new = w(s.wl, F_new, w(s.wu, -F_new, 0.0))
   lam_cur = jnp.maximum(lam, 0.0)
-  blocks = droppable & (lam_new < 0.0) & e(mode_tgt)
+  blocks = droppable & (lam_new < (-tol.dtol if _harris(s.z.dtype) else 0.0)) & e(mode_tgt)
   ratio = w(blocks, lam_cur / w(blocks, lam_cur - lam_new, 1.0), jnp.inf)
   t = jnp.where(run, jnp.minimum(la.vmin(ratio), 1.0), 0.0)
   partial = mode_tgt & (t < 1.0)
@@ -351,7 +345,7 @@ def _step(p: _Problem, tol: _Tol, s: _State, run) -> _State:
   blocker = la.first_max(-ratio, blocks)
   t, partial, full, blocker = bar((t, partial, full, blocker))
   z = w(e(full), z_new, s.z + e(t) * (z_new - s.z))
-  F = w(e(full), F_new, F_cur + e(t) * (F_new - F_cur))
+  F = w(e(full), F_new, s.F + e(t) * (F_new - s.F))
   r = w(la.bcast(full, s.r), r_new, s.r + la.bcast(t, s.r) * (r_new - s.r))
   nb = ~(blocker & e(partial))
   wl = w(e(full), fl, s.wl & nb)
@@ -359,9 +353,7 @@ def _step(p: _Problem, tol: _Tol, s: _State, run) -> _State:
   tl = w(e(run), tl & ~e(full), s.tl)
   tu = w(e(run), tu & ~e(full), s.tu)
   z, F, r, wl, wu, tl, tu = bar((z, F, r, wl, wu, tl, tu))
-  # a problem that does not run keeps its state, F at its own weight
-  F = w(e(run), F, s.F)
-  opt, certified, f = _tests(p, tol, z, F, r, zbar, wl, wu, tl, tu, w(run, mu, _weight(p, s.it - 1)))
+  opt, certified, f = _tests(p, tol, z, F, r, zbar, wl, wu, tl, tu)
   if _needs_settling(z.dtype):  # converged: certified after a refinement that no longer makes progress
     f_old = 0.5 * (la.dot(s.r, s.r) + la.dot(p.damp * s.z, s.z))
     certified = certified & refine & (f >= 0.5 * f_old)
@@ -411,7 +403,7 @@ def _init(A, b, lo, hi, w, eps, damping, al, au, warm: bool = True):
   dtol = TOL_FACTOR * meps * (e(sig * (sig * zscale + bnorm)) + p.damp * zbox)
   tol = _Tol(TOL_FACTOR * meps * scale, dtol, jnp.full(scale.shape, TOL_GAP[jnp.dtype(dt).name], dt))
   fz = jnp.zeros_like(wl0)
-  opt, conv, _ = _tests(p, tol, z0, F0, r0, zc, wl0, wu0, fz, fz, p.eps)
+  opt, conv, _ = _tests(p, tol, z0, F0, r0, zc, wl0, wu0, fz, fz)
   if _needs_settling(z0.dtype):
     conv = jnp.zeros_like(conv)
   s = _State(z0, F0, r0, zc, wl0, wu0, fz, fz, jnp.zeros(opt.shape, jnp.int32), opt, conv)
@@ -609,8 +601,7 @@ def solve_box_lsq(A, b, lo, hi, weights=None, eps=DEFAULT_EPS, iters: int = DEFA
     eps: the proximal weight, relative to each column's ||W a_j||^2 (default 1e-12): a
       numerical device that does not move the answer (it is refined away). 0 means the
       floor `EPS_FLOOR` (float64 1e-12, float32 1e-5; smaller values are raised to it);
-      after `STALL_ITERS` iterations an unconverged problem goes on at max(eps,
-      `STALL_EPS`) (module docstring); values above `EPS_MAX` (float64 1e-8, float32 1e-4: a larger weight
+      values above `EPS_MAX` (float64 1e-8, float32 1e-4: a larger weight
       makes the refinement creep along ill-conditioned directions) raise `QpjaxError`.
     iters: static cap on the iterations (default 150); the loop stops earlier when every
       problem is converged. A cold start needs about one iteration per active bound, and

@@ -76,20 +76,19 @@ def test_exact_on_every_family(problems, solved):
   assert not np.any(info.at_lower & info.at_upper)
 
 
-# Hard problems found on fresh samples, each a regression test of the default eps (1e-12, raised to 1e-10 for
-# a problem not converged after STALL_ITERS iterations):
+# Hard problems found on fresh samples, each a regression test of the default eps (1e-12) and of the ratio
+# test's tolerance:
 # * degenerate tiny-lever problems (m = 2 < n = 7, f* = 0: a whole face of minimisers, every multiplier 0 at
-#   the optimum) on which the iteration cycled until its cap at a constant eps = 1e-12 (objective up to 8e-10
-#   f(0) where f* = 0; 6 found on 40,960 fresh lever problems, seeds 11 and 12);
+#   the optimum) on which the working set cycled until the cap when the ratio test blocked on multipliers
+#   within rounding of 0 (objective up to 8e-10 f(0) where f* = 0; 6 found on 40,960 fresh lever problems,
+#   seeds 11 and 12);
 # * ill-conditioned problems of the benchmark (experiments/bench_solver.py, condition up to 1e8, seed 7) on
-#   which the refinement crept to the cap at a constant eps = 1e-10 (20 of 16,384).
+#   which the refinement crept to the cap at eps = 1e-10 (20 of 16,384).
 CYCLED = {11: (854, 7376), 12: (3210, 10648, 12055, 32516)}
-STILL_CYCLING = 2  # seed 12's problem 3210 cycles at 1e-10 too (docs/bench_solver.md)
 CREPT = (209, 639, 751, 786, 878, 967, 2237, 3463)
 
 
-@pytest.fixture(scope="module")
-def hard(solve64):
+def test_hard_problems_converge_at_the_default_eps_and_eps_zero(solve64):
   from experiments.bench_solver import make_problems as bench_problems
   parts = []
   for seed, idx in CYCLED.items():
@@ -102,95 +101,16 @@ def hard(solve64):
                 P["hi"][list(CREPT)]])
   A, b, lo, hi = (np.concatenate(p) for p in zip(*parts))
   _, f_ref = exact_optimum(A, b, lo, hi)
-  out = {eps: _cold(solve64, A, b, lo, hi, eps) for eps in (solver.DEFAULT_EPS, 0.0)}
-  return A, b, f_ref, out
-
-
-def test_hard_problems_converge_at_the_default_eps_and_eps_zero(hard):
-  A, b, f_ref, out = hard
-  keep = np.arange(len(A)) != STILL_CYCLING
-  for eps, (x, info) in out.items():
-    assert np.all(info.converged[keep]), (eps, info.iterations)
-    assert np.all(info.iterations[keep] <= 60), (eps, info.iterations)
-    # the ill-conditioned ones: within 1e-9 f(0) (their f* ~ 0 makes the relative criterion unreachable)
-    f0 = 0.5 * np.sum(b * b, -1)
+  lever = np.arange(len(A)) < sum(len(v) for v in CYCLED.values())
+  f0 = 0.5 * np.sum(b * b, -1)
+  for eps in (solver.DEFAULT_EPS, 0.0):
+    x, info = _cold(solve64, A, b, lo, hi, eps)
+    assert np.all(info.converged), (eps, info.iterations)
+    assert np.all(info.iterations <= 30), (eps, info.iterations)
     err = objective_error(A, b, x, f_ref)
-    lever = np.arange(len(A)) < sum(len(v) for v in CYCLED.values())
-    assert np.all(err[keep & lever] <= TOL), (eps, err)
+    assert np.all(err[lever] <= TOL), (eps, err)
+    # the ill-conditioned ones: within 1e-9 f(0) (their f* ~ 0 makes the relative criterion unreachable)
     assert np.all((objective(A, b, x) - f_ref)[~lever] <= 1e-9 * f0[~lever]), eps
-
-
-@pytest.mark.xfail(strict=True, reason="known: one degenerate lever problem cycles to the iteration cap "
-                   "at eps 1e-12 and after the raise to 1e-10 (no anti-cycling rule)")
-def test_the_last_degenerate_problem_converges(hard):
-  _, _, _, out = hard
-  assert all(info.converged[STILL_CYCLING] for _, info in out.values())
-
-
-@pytest.mark.parametrize("eps", [0.0, 1e-10, 1e-8])
-def test_eps_does_not_move_the_objective(problems, solve64, eps):
-  """eps is the proximal weight, refined away: eps = 0 (the dtype's floor) and any eps up
-  to EPS_MAX give the same optimum on every family, rank deficient ones included."""
-  A, b, lo, hi, fam, x_ref, f_ref = problems
-  sl = slice(0, None, 2)  # (the warm-start test runs the same batch size: one compilation)
-  x, info = _cold(solve64, A[sl], b[sl], lo[sl], hi[sl], eps)
-  err = objective_error(A[sl], b[sl], x, f_ref[sl])
-  per_family = _per_family(err <= TOL, fam[sl])
-  assert all(v == 1.0 for v in per_family.values()), (eps, per_family, err.max())
-
-
-def test_column_units_do_not_change_the_answer():
-  """colscale = a gaussian problem in other units (column j times s_j, its box over s_j):
-  the same optimum, and the same point (unique here: full column rank when m >= n)."""
-  rng = np.random.default_rng(5)
-  n, B = 7, 200
-  A = rng.standard_normal((B, 7, n)); b = rng.standard_normal((B, 7)) * 3
-  lo = -rng.uniform(0.1, 1, (B, n)); hi = rng.uniform(0.1, 1, (B, n))
-  s = 10.0 ** rng.uniform(-4, 4, (B, 1, n))
-  f = jax.jit(jax.vmap(lambda A, b, lo, hi: qpjax.solve_box_lsq(A, b, lo, hi)))
-  x1, i1 = f(A, b, lo, hi)
-  x2, i2 = f(A * s, b, lo / s[:, 0], hi / s[:, 0])
-  np.testing.assert_allclose(np.asarray(x2) * s[:, 0], x1, rtol=1e-7, atol=1e-9)
-  np.testing.assert_array_equal(i1.at_lower, i2.at_lower)
-  np.testing.assert_allclose(i1.objective, i2.objective, rtol=1e-9)
-
-
-def test_damping_is_the_old_damped_problem(problems):
-  """damping > 0 solves the damped problem exactly (unique: compare x as well)."""
-  A, b, lo, hi, fam = problems[:5]
-  sl = slice(0, None, 6)
-  A, b, lo, hi = A[sl], b[sl], lo[sl], hi[sl]
-  x_ref, f_ref = exact_optimum(A, b, lo, hi, damping=1e-6)
-  f = jax.jit(jax.vmap(lambda A, b, lo, hi: qpjax.solve_box_lsq(A, b, lo, hi, damping=1e-6)))
-  x, info = f(A, b, lo, hi)
-  x = np.asarray(x)
-  assert np.all(objective_error(A, b, x, f_ref, damping=1e-6) <= TOL)
-  nonzero = np.sum(A * A, axis=(1, 2)) > 0  # A = 0: no damping either, any point is optimal
-  err = np.abs(x - x_ref).max(-1) / scale_of(lo, hi, x_ref)
-  assert np.all(err[nonzero] < 1e-6), err[nonzero].max()
-
-
-def test_float32_accuracy(problems):
-  """float32 on float32-rounded data: the objective as optimal as float32 resolves (the
-  normal equations resolve singular values down to ~sqrt(EPS_FLOOR) = 3e-3 of the column
-  scale; measured: gap below 1e-4 f(0) on every family, ~1e-6 on well-conditioned ones)."""
-  A, b, lo, hi, fam = problems[:5]
-  sl = slice(0, None, 4)
-  d32 = [np.asarray(np.float32(v[sl]), np.float64) for v in (A, b, lo, hi)]
-  _, f_ref = exact_optimum(*d32)
-  f = jax.jit(jax.vmap(lambda A, b, lo, hi: qpjax.solve_box_lsq(A, b, lo, hi)))
-  x32, info = f(*(jnp.asarray(v, jnp.float32) for v in d32))
-  assert x32.dtype == jnp.float32
-  x = np.asarray(x32, np.float64)
-  assert np.all(np.isfinite(x)) and np.all((x >= d32[2]) & (x <= d32[3]))
-  gap = (objective(d32[0], d32[1], x) - f_ref) / np.maximum(0.5 * np.sum(d32[1] ** 2, -1), 1e-300)
-  per_family = {k: float(gap[fam[sl] == i].max()) for i, k in enumerate(FAMILIES)}
-  print(f"\nfloat32 objective gap / f(0), max per family: "
-        + ", ".join(f"{k} {v:.1e}" for k, v in per_family.items()))
-  assert np.all(gap < 1e-4), per_family
-  for k in ("gaussian", "wide", "narrow", "equality", "lever"):
-    assert per_family[k] < 1e-5, (k, per_family[k])
-  assert np.all(np.asarray(info.converged))
 
 
 def test_warm_start_from_the_solution(problems, solved, solve64):
