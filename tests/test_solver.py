@@ -8,8 +8,8 @@ import pytest
 import qpjax
 from qpjax import _linalg as la
 from qpjax import solver
-from tests._problems import (FAMILIES, M_PAD, duality_gap, exact_optimum, make_families, make_problems, objective,
-                             objective_error, scale_of)
+from tests._problems import (FAMILIES, M_PAD, duality_gap, exact_optimum, make_families, make_problems,
+                             objective, objective_error, scale_of)
 
 PER_FAMILY = 500  # 8 families -> 4,000 problems
 TOL = 1e-9  # relative objective error (tests._problems.objective_error)
