@@ -88,7 +88,9 @@ CYCLED = {11: (854, 7376), 12: (3210, 10648, 12055, 32516)}
 CREPT = (209, 639, 751, 786, 878, 967, 2237, 3463)
 
 
-def test_hard_problems_converge_at_the_default_eps_and_eps_zero(solve64):
+def test_hard_problems_converge_at_the_default_eps_and_eps_zero(problems, solve64):
+  """The hard problems, topped up with family problems to the warm-start test's batch size (one
+  compilation for both)."""
   from experiments.bench_solver import make_problems as bench_problems
   parts = []
   for seed, idx in CYCLED.items():
@@ -101,16 +103,20 @@ def test_hard_problems_converge_at_the_default_eps_and_eps_zero(solve64):
                 P["hi"][list(CREPT)]])
   A, b, lo, hi = (np.concatenate(p) for p in zip(*parts))
   _, f_ref = exact_optimum(A, b, lo, hi)
-  lever = np.arange(len(A)) < sum(len(v) for v in CYCLED.values())
+  k = len(A)
+  lever = np.arange(k) < sum(len(v) for v in CYCLED.values())
   f0 = 0.5 * np.sum(b * b, -1)
+  fill = len(problems[0]) // 2 - k
+  A, b, lo, hi = (np.concatenate([v, w[:fill]]) for v, w in zip((A, b, lo, hi), problems[:4]))
   for eps in (solver.DEFAULT_EPS, 0.0):
     x, info = _cold(solve64, A, b, lo, hi, eps)
+    x, info = x[:k], jax.tree.map(lambda v: v[:k], info)
     assert np.all(info.converged), (eps, info.iterations)
     assert np.all(info.iterations <= 30), (eps, info.iterations)
-    err = objective_error(A, b, x, f_ref)
+    err = objective_error(A[:k], b[:k], x, f_ref)
     assert np.all(err[lever] <= TOL), (eps, err)
     # the ill-conditioned ones: within 1e-9 f(0) (their f* ~ 0 makes the relative criterion unreachable)
-    assert np.all((objective(A, b, x) - f_ref)[~lever] <= 1e-9 * f0[~lever]), eps
+    assert np.all((objective(A[:k], b[:k], x) - f_ref)[~lever] <= 1e-9 * f0[~lever]), eps
 
 
 def test_warm_start_from_the_solution(problems, solved, solve64):
