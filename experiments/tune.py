@@ -418,23 +418,35 @@ class Compiled:
     self.name = name
     self.cache: dict = {}
     self.stats: list = []
+    self._unrun: dict = {}  # key -> its stats entry: compiled, not run yet
 
-  def __call__(self, *args):
-    key = jax.tree_util.tree_structure(args), tuple(str(jax.typeof(x)) for x in jax.tree_util.tree_leaves(args))
-    exe = self.cache.get(key)
-    if exe is None:
+  @staticmethod
+  def _key(args):
+    return jax.tree_util.tree_structure(args), tuple(str(jax.typeof(x)) for x in jax.tree_util.tree_leaves(args))
+
+  def compile(self, *args) -> None:
+    """Lower and compile for these argument shapes now, without running (so that a wall-time budget split
+    after it is not eaten by the compile); the first call's run time is recorded when it comes."""
+    key = self._key(args)
+    if key not in self.cache:
       t0 = time.perf_counter()
       lowered = self.jitted.lower(*args)
       t1 = time.perf_counter()
-      exe = lowered.compile()
-      t2 = time.perf_counter()
-      out = jax.block_until_ready(exe(*args))
-      t3 = time.perf_counter()
-      self.cache[key] = exe
-      self.stats.append(dict(name=self.name, lower_s=t1 - t0, compile_s=t2 - t1, first_run_s=t3 - t2,
-                             **memory_stats(exe)))
-      return out
-    return exe(*args)
+      self.cache[key] = lowered.compile()
+      self.stats.append(dict(name=self.name, lower_s=t1 - t0, compile_s=time.perf_counter() - t1,
+                             first_run_s=None, **memory_stats(self.cache[key])))
+      self._unrun[key] = self.stats[-1]
+
+  def __call__(self, *args):
+    key = self._key(args)
+    self.compile(*args)
+    st = self._unrun.pop(key, None)
+    if st is None:
+      return self.cache[key](*args)
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(self.cache[key](*args))
+    st["first_run_s"] = time.perf_counter() - t0
+    return out
 
 
 def memory_stats(exe) -> dict:
@@ -868,6 +880,11 @@ def _train(a, cfg, heads, models, fns, value_fn, batch_fn, sampler, k_calib, dua
   # of what is left when training starts, equally; the searches the rest (their candidate count is the
   # number of adam steps done, so they keep the same episode budget unless their own time runs out)
   deadline = None if a.budget_s is None else t_start + a.budget_s
+  if deadline is not None and a.starts:  # compile every gradient program first: the split below is of running time
+    ep0 = batch_fn(0)
+    for m in models:
+      fns[m].grad.compile(jnp.asarray(theta_from(*parse_start(a.starts[0]))), ep0, dual)
+    say(f"gradient programs compiled ({time.time() - t0:.0f} s since calibration started)")
   train_end = None if deadline is None else time.time() + 0.75 * max(deadline - time.time(), 0.0)
   runs = {}
   plan = [(m, s) for m in models for s in a.starts]

@@ -224,6 +224,22 @@ def test_constraint_reacts_to_unsafe_estimates(fns, episodes):
   assert float(aux_u.f) < float(aux_c.f)  # ... and faster: the trade-off the constraint arbitrates
 
 
+def test_compiled_ahead_of_time_then_run():
+  """`Compiled.compile` builds the executable without running it (the budget split of `--budget-s` comes
+  after it); the first call then records its run time, and the same shapes never compile again."""
+  c = tune.Compiled(lambda x: 2.0 * x, "double")
+  x = jnp.arange(3.0)
+  c.compile(x)
+  assert len(c.stats) == 1 and c.stats[0]["first_run_s"] is None and c.stats[0]["compile_s"] >= 0
+  np.testing.assert_array_equal(c(x), 2.0 * np.arange(3.0))
+  assert c.stats[0]["first_run_s"] >= 0
+  c(x + 1.0)
+  c.compile(x)
+  assert len(c.stats) == 1
+  c(jnp.arange(4.0))
+  assert len(c.stats) == 2 and c.stats[1]["first_run_s"] >= 0
+
+
 def test_cli_help(capsys):
   with pytest.raises(SystemExit) as e:
     tune.main(["--help"])
@@ -236,7 +252,7 @@ def test_cli_help(capsys):
 def test_cli_runs(fns, tmp_path):
   """The CLI end to end at the fixture's sizes (its compiled functions): JSON, table, episodes and figure;
   every start and its tuned point are rows; the baselines have the adam runs' episode budget."""
-  out = tune.main(CLI + ["--out", str(tmp_path)])
+  out = tune.main(CLI + ["--out", str(tmp_path), "--budget-s", "1e6"])  # the budgeted path, never binding
   for f in ("tune.json", "table.md", "heldout_episodes.npz", "tune_curve.png"):
     assert os.path.getsize(tmp_path / f) > 0, f
   js = json.loads((tmp_path / "tune.json").read_text())
