@@ -22,7 +22,8 @@ damped problem in its box, through the extra task rows [sI] (`damped_task`: with
 `qp_control` is wrong for a redundant task, see docs/policy_results.md). Each arm is trained by reverse-mode
 gradients (`jax.value_and_grad`) through T steps of `envs.runner.run_episode` -- observation, the arm, the
 plant -- with optax adam. The loss is the time-mean squared feature error of each episode over its initial
-error squared (mean over the batch); nothing in it is about limits. The controller passed to the runner
+error squared, saturated at --loss-cap per episode (mean over the batch; `make_loss`); nothing in it is
+about limits. The controller passed to the runner
 is a closure over the policy parameters: it receives (limits, q, qd_prev, A, b_ibvs, h), and b_ibvs =
 -lam (s - s*) carries the feature error, so the runner and its `Metrics` are used as they are. The
 plant step and the servo model are wrapped in `jax.checkpoint` (--remat, default on) so that the
@@ -98,6 +99,7 @@ class PolicyConfig:
   iters: int = 30               # adam steps per arm
   lr: float = 1e-2              # adam learning rate
   clip_norm: float = 1.0        # global-norm gradient clipping
+  loss_cap: float = 4.0         # per-episode loss saturates at this (cap tanh(x / cap); 0: the raw x), see make_loss
   hidden: int = 32              # MLP width
   depth: int = 2                # hidden layers
   lam: float = 2.0              # base IBVS gain [1/s] (b_ibvs = -lam (s - s*); slow on purpose)
@@ -294,11 +296,23 @@ def make_servo_model(robot, cfg: PolicyConfig):
 
 
 # ------------------------------------------------------------------------------------------------- loss
+def episode_loss(mean_sq_err, start_err, cap: float):
+  """rho(x) per episode, x = mean_sq_err / max(start_err, 1)^2, rho(x) = cap tanh(x / cap) (cap = 0: x)."""
+  e0 = jnp.maximum(start_err, 1.0)
+  x = mean_sq_err / (e0 * e0)
+  return cap * jnp.tanh(x / cap) if cap > 0 else x
+
+
 def make_loss(scene, cfg: PolicyConfig):
   """`loss(params, episodes, start_err, arm) -> (L (), Metrics (B, ...))` (pure; jit / grad it).
 
-  L = mean over the batch of mean_t e_t^2 / e_0^2, e_t the feature error [px] at steps 0..T (the runner's
-  `Metrics.mean_sq_err`), e_0 the initial error (`Factors.start_err`, at least 1 px)."""
+  L = mean over the batch of rho(x), x = mean_t e_t^2 / e_0^2, e_t the feature error [px] at steps 0..T
+  (the runner's `Metrics.mean_sq_err`), e_0 the initial error (`Factors.start_err`, at least 1 px), and
+  rho(x) = c tanh(x / c) with c = `loss_cap` (c = 0: rho(x) = x). A converging episode has x <= 1, where
+  rho changes the loss by less than x^3 / (3 c^2) (2 % at x = 1 for c = 4); an episode whose features run
+  away counts at most c, with a vanishing gradient, instead of dominating the batch: without the cap, at
+  B = 1,024 an episode whose features went through the camera plane (x ~ 1e13) made one step's gradient
+  1e9 times the usual and the layer and clip arms diverged (docs/policy_results.md)."""
   from envs import runner
 
   plant = make_plant(scene.robot, cfg)
@@ -309,8 +323,7 @@ def make_loss(scene, cfg: PolicyConfig):
     run = functools.partial(runner.run_episode, scene, ctrl, T=cfg.T, plant=plant, tol_px=cfg.tol_px,
                             servo_model=servo_model)
     metrics, _ = jax.vmap(run)(episodes)
-    e0 = jnp.maximum(start_err, 1.0)
-    return jnp.mean(metrics.mean_sq_err / (e0 * e0)), metrics
+    return jnp.mean(episode_loss(metrics.mean_sq_err, start_err, cfg.loss_cap)), metrics
 
   return loss
 
@@ -529,6 +542,8 @@ class PolicyCLIConfig:
   T: int = _S(_D.T, "control steps per episode")
   iters: int = _S(_D.iters, "adam steps per arm")
   lr: float = _S(_D.lr, "adam learning rate")
+  loss_cap: float = _S(_D.loss_cap, "per-episode loss cap c: c tanh(x / c) of the episode's normalised mean "
+                       "squared error x (0 = no cap)")
   hidden: int = _S(_D.hidden, "MLP width")
   depth: int = _S(_D.depth, "hidden layers")
   lam: float = _S(_D.lam, "base IBVS gain [1/s]")
@@ -582,6 +597,8 @@ def _parse(argv=None):
   arms = tuple(x for x in a.arms.split(",") if x)
   if not arms:
     raise QpjaxError(f"{r.where('arms')} must be a comma-separated subset of {','.join(ARMS)}, got {a.arms!r}")
+  if not (a.loss_cap >= 0 and np.isfinite(a.loss_cap)):
+    raise QpjaxError(f"{r.where('loss_cap')} must be a finite number >= 0, got {a.loss_cap}")
   if not 0 <= a.block_prob <= 1:
     raise QpjaxError(f"{r.where('block_prob')} must be in [0, 1], got {a.block_prob}")
   return a, a.policy_config(), arms

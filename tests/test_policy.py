@@ -164,6 +164,23 @@ def test_damped_layer_gradient_on_redundant_tasks():
   np.testing.assert_allclose(g[free], fd[free], rtol=1e-6, atol=1e-8)  # no bound: to FD accuracy
 
 
+def test_episode_loss_cap():
+  """The capped episode loss: the raw normalised error where episodes converge (x <= 1, within x^3 / 3c^2),
+  at most c with a vanishing, finite gradient where the features ran away (x ~ 1e13, as seen at B = 1,024)."""
+  e0 = jnp.array([10.0, 10.0, 10.0, 0.5])
+  mse = jnp.array([1.0, 50.0, 100.0, 0.25])  # x = 0.01, 0.5, 1, 0.25 (e0 floored at 1 px)
+  x = np.array([0.01, 0.5, 1.0, 0.25])
+  np.testing.assert_allclose(policy.episode_loss(mse, e0, 0.0), x, rtol=1e-6)
+  rho = np.asarray(policy.episode_loss(mse, e0, 4.0))
+  assert np.all(rho <= x) and np.all(x - rho <= x ** 3 / (3 * 16.0) + 1e-7)
+  big = jnp.array([1e13 * 100.0])
+  assert float(policy.episode_loss(big, jnp.array([10.0]), 4.0)[0]) <= 4.0
+  g = jax.grad(lambda m: policy.episode_loss(m, jnp.array([10.0]), 4.0).sum())(big)
+  assert np.isfinite(g).all() and abs(float(g[0])) < 1e-30
+  g1 = jax.grad(lambda m: policy.episode_loss(m, e0, 4.0).sum())(mse)
+  assert np.all(np.asarray(g1) > 0)  # still a descent signal on every converging episode
+
+
 def test_sampler_is_deterministic_and_streams_differ(setup):
   _, ep, fac, _, _, sample = setup
   ep2, _ = sample(0, 0)
@@ -180,7 +197,7 @@ def test_cli_presets_and_errors():
   assert cfg.batch >= 1024 and cfg.iters == 7
   _, cfg, arms = policy.parse_args(["--plant", "dynamic", "--arms", "layer,none"])
   assert cfg.plant == "dynamic" and arms == ("layer", "none")
-  for bad in (["--arms", "layer,qp"], ["--batch", "0"], ["--plant", "real"]):
+  for bad in (["--arms", "layer,qp"], ["--batch", "0"], ["--plant", "real"], ["--loss-cap", "-1"]):
     with pytest.raises(SystemExit):
       policy.parse_args(bad)
 
