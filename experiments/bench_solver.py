@@ -8,7 +8,7 @@ On one GPU (float32 and float64, batches of 1M and 4M; see docs/bench_solver_gpu
 
 Sections (every peer is measured in the same run, on the same problems):
 1. latency, one robot (n = 7, m = 4), float64: jitted calls from numpy inputs, median and p99 of
-   single calls: a trivial jitted function (the floor of a jitted call), `solve_box_lsq`,
+   single calls, interleaved across the rows and each row alone (`_latency`): a trivial jitted function (the floor of a jitted call), `solve_box_lsq`,
    `qp_control` cold and warm (the previous call's active set passed back as `active0`),
    `qpjax.compile_control` (the real-robot recipe: one compiled call on one packed array, the
    warm start fed back; one kernel with `--xla-small-loops 1048576`), and daqp's C solver
@@ -141,15 +141,23 @@ def _best(f, args, repeats, budget_s=30.0):
 
 
 def _latency(calls: dict, reps: int) -> dict:
-  """name -> (median, p99) in us of single calls, the calls interleaved round-robin (so that
-  a load change on a shared machine hits every row alike). Each call is `fn(i)` -> host."""
+  """name -> (median, p99, median alone, p99 alone) in us of single calls. First interleaved
+  round-robin (so that a load change on a shared machine hits every row alike), then each row
+  alone, `reps` calls in a row: interleaving evicts one call's code and data from the caches for
+  the next (measured 2026-12-18: a trivial jitted call 24 us alone, 37 us interleaved with
+  `qp_control`, 57 us among this benchmark's nine rows). Each call is `fn(i)` -> host."""
   for fn in calls.values():
     fn(0)
   ts = {k: np.empty(reps) for k in calls}
   for i in range(reps):
     for k, fn in calls.items():
       t = time.perf_counter(); fn(i); ts[k][i] = time.perf_counter() - t
-  return {k: (float(np.median(v) * 1e6), float(np.quantile(v, 0.99) * 1e6)) for k, v in ts.items()}
+  alone = {k: np.empty(reps) for k in calls}
+  for k, fn in calls.items():
+    for i in range(reps):
+      t = time.perf_counter(); fn(i); alone[k][i] = time.perf_counter() - t
+  q = lambda v: (float(np.median(v) * 1e6), float(np.quantile(v, 0.99) * 1e6))
+  return {k: q(ts[k]) + q(alone[k]) for k in calls}
 
 
 def _daqp_solve(daqp, A, b, lo, hi, G=None, g=None, damping=0.0, full=False, **settings):
@@ -661,10 +669,14 @@ def _main(argv=None) -> int:
     lat = results["latency"]
     ref = lat.get("daqp (C, Python API), same box problem")
     md += [f"Latency, one problem (n = 7, m = {args.m}), float64, numpy in / numpy out, "
-           f"{args.latency_reps} single calls per row, interleaved:", "",
-           "| call | median us | p99 us | median / daqp |", "|---|---|---|---|"]
-    for k, (p50, p99) in lat.items():
-      md.append(f"| {k} | {p50:.1f} | {p99:.1f} | {'' if ref is None else format(p50 / ref[0], '.2f')} |")
+           f"{args.latency_reps} single calls per row, interleaved round-robin, then each row alone "
+           "(its calls in a row):", "",
+           "| call | median us | p99 us | median / daqp | alone: median us | alone: p99 us | alone: median / daqp |",
+           "|---|---|---|---|---|---|---|"]
+    rel = lambda x, r: "" if ref is None else format(x / r, ".2f")
+    for k, (p50, p99, a50, a99) in lat.items():
+      md.append(f"| {k} | {p50:.1f} | {p99:.1f} | {rel(p50, ref and ref[0])} | {a50:.1f} | {a99:.1f} | "
+                f"{rel(a50, ref and ref[2])} |")
     md.append("")
   md += [f"Throughput: m = {args.m}, n = 7, mixed families (3 % infinite bounds); best of "
          f"{args.repeats} calls.", "",
