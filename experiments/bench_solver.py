@@ -8,7 +8,8 @@ On one GPU (float32 and float64, batches of 1M and 4M; see docs/bench_solver_gpu
 
 Sections (every peer is measured in the same run, on the same problems):
 1. latency, one robot (n = 7, m = 4), float64: jitted calls from numpy inputs, median and p99 of
-   single calls, interleaved across the rows and each row alone (`_latency`): a trivial jitted function (the floor of a jitted call), `solve_box_lsq`,
+   single calls, interleaved across the rows and each row alone (`_latency`): a trivial jitted
+   function (the floor of a jitted call), `solve_box_lsq`,
    `qp_control` cold and warm (the previous call's active set passed back as `active0`),
    `qpjax.compile_control` (the real-robot recipe: one compiled call on one packed array, the
    warm start fed back; one kernel with `--xla-small-loops 1048576`), and daqp's C solver

@@ -99,7 +99,7 @@ class PolicyConfig:
   iters: int = 30               # adam steps per arm
   lr: float = 1e-2              # adam learning rate
   clip_norm: float = 1.0        # global-norm gradient clipping
-  loss_cap: float = 4.0         # per-episode loss saturates at this (cap tanh(x / cap); 0: the raw x), see make_loss
+  loss_cap: float = 4.0         # per-episode loss cap c: c tanh(x / c) (0: the raw x; see make_loss)
   hidden: int = 32              # MLP width
   depth: int = 2                # hidden layers
   lam: float = 2.0              # base IBVS gain [1/s] (b_ibvs = -lam (s - s*); slow on purpose)

@@ -880,7 +880,7 @@ def _train(a, cfg, heads, models, fns, value_fn, batch_fn, sampler, k_calib, dua
   # of what is left when training starts, equally; the searches the rest (their candidate count is the
   # number of adam steps done, so they keep the same episode budget unless their own time runs out)
   deadline = None if a.budget_s is None else t_start + a.budget_s
-  if deadline is not None and a.starts:  # compile every gradient program first: the split below is of running time
+  if deadline is not None and a.starts:  # compile the gradient programs first: the split below is of run time
     ep0 = batch_fn(0)
     for m in models:
       fns[m].grad.compile(jnp.asarray(theta_from(*parse_start(a.starts[0]))), ep0, dual)
