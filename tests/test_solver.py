@@ -119,6 +119,72 @@ def test_hard_problems_converge_at_the_default_eps_and_eps_zero(problems, solve6
     assert np.all((objective(A[:k], b[:k], x) - f_ref)[~lever] <= 1e-9 * f0[~lever]), eps
 
 
+@pytest.mark.parametrize("eps", [0.0, 1e-10, 1e-8])
+def test_eps_does_not_move_the_objective(problems, solve64, eps):
+  """eps is the proximal weight, refined away: eps = 0 (the dtype's floor) and any eps up
+  to EPS_MAX give the same optimum on every family, rank deficient ones included."""
+  A, b, lo, hi, fam, x_ref, f_ref = problems
+  sl = slice(0, None, 2)  # (the warm-start test runs the same batch size: one compilation)
+  x, info = _cold(solve64, A[sl], b[sl], lo[sl], hi[sl], eps)
+  err = objective_error(A[sl], b[sl], x, f_ref[sl])
+  per_family = _per_family(err <= TOL, fam[sl])
+  assert all(v == 1.0 for v in per_family.values()), (eps, per_family, err.max())
+
+
+def test_column_units_do_not_change_the_answer():
+  """colscale = a gaussian problem in other units (column j times s_j, its box over s_j):
+  the same optimum, and the same point (unique here: full column rank when m >= n)."""
+  rng = np.random.default_rng(5)
+  n, B = 7, 200
+  A = rng.standard_normal((B, 7, n)); b = rng.standard_normal((B, 7)) * 3
+  lo = -rng.uniform(0.1, 1, (B, n)); hi = rng.uniform(0.1, 1, (B, n))
+  s = 10.0 ** rng.uniform(-4, 4, (B, 1, n))
+  f = jax.jit(jax.vmap(lambda A, b, lo, hi: qpjax.solve_box_lsq(A, b, lo, hi)))
+  x1, i1 = f(A, b, lo, hi)
+  x2, i2 = f(A * s, b, lo / s[:, 0], hi / s[:, 0])
+  np.testing.assert_allclose(np.asarray(x2) * s[:, 0], x1, rtol=1e-7, atol=1e-9)
+  np.testing.assert_array_equal(i1.at_lower, i2.at_lower)
+  np.testing.assert_allclose(i1.objective, i2.objective, rtol=1e-9)
+
+
+def test_damping_is_the_old_damped_problem(problems):
+  """damping > 0 solves the damped problem exactly (unique: compare x as well)."""
+  A, b, lo, hi, fam = problems[:5]
+  sl = slice(0, None, 6)
+  A, b, lo, hi = A[sl], b[sl], lo[sl], hi[sl]
+  x_ref, f_ref = exact_optimum(A, b, lo, hi, damping=1e-6)
+  f = jax.jit(jax.vmap(lambda A, b, lo, hi: qpjax.solve_box_lsq(A, b, lo, hi, damping=1e-6)))
+  x, info = f(A, b, lo, hi)
+  x = np.asarray(x)
+  assert np.all(objective_error(A, b, x, f_ref, damping=1e-6) <= TOL)
+  nonzero = np.sum(A * A, axis=(1, 2)) > 0  # A = 0: no damping either, any point is optimal
+  err = np.abs(x - x_ref).max(-1) / scale_of(lo, hi, x_ref)
+  assert np.all(err[nonzero] < 1e-6), err[nonzero].max()
+
+
+def test_float32_accuracy(problems):
+  """float32 on float32-rounded data: the objective as optimal as float32 resolves (the
+  normal equations resolve singular values down to ~sqrt(EPS_FLOOR) = 3e-3 of the column
+  scale; measured: gap below 1e-4 f(0) on every family, ~1e-6 on well-conditioned ones)."""
+  A, b, lo, hi, fam = problems[:5]
+  sl = slice(0, None, 4)
+  d32 = [np.asarray(np.float32(v[sl]), np.float64) for v in (A, b, lo, hi)]
+  _, f_ref = exact_optimum(*d32)
+  f = jax.jit(jax.vmap(lambda A, b, lo, hi: qpjax.solve_box_lsq(A, b, lo, hi)))
+  x32, info = f(*(jnp.asarray(v, jnp.float32) for v in d32))
+  assert x32.dtype == jnp.float32
+  x = np.asarray(x32, np.float64)
+  assert np.all(np.isfinite(x)) and np.all((x >= d32[2]) & (x <= d32[3]))
+  gap = (objective(d32[0], d32[1], x) - f_ref) / np.maximum(0.5 * np.sum(d32[1] ** 2, -1), 1e-300)
+  per_family = {k: float(gap[fam[sl] == i].max()) for i, k in enumerate(FAMILIES)}
+  print(f"\nfloat32 objective gap / f(0), max per family: "
+        + ", ".join(f"{k} {v:.1e}" for k, v in per_family.items()))
+  assert np.all(gap < 1e-4), per_family
+  for k in ("gaussian", "wide", "narrow", "equality", "lever"):
+    assert per_family[k] < 1e-5, (k, per_family[k])
+  assert np.all(np.asarray(info.converged))
+
+
 def test_warm_start_from_the_solution(problems, solved, solve64):
   """A warm start from the answer's own active set converges at once (at most one
   proximal refinement, on more than 98 % of the problems) to an optimum as good: the warm start
