@@ -50,8 +50,9 @@ Newton on the natural residual; Hintermueller, Ito & Kunisch 2002). It keeps a w
 of variables fixed at a bound whose multipliers :math:`\lambda_i = \pm F_i(z) \ge 0` stay
 non-negative (dual feasibility), and at each iteration moves the most violated free
 variable to its bound along the exact Newton path, dropping a working-set variable when
-its multiplier reaches zero first (the dual objective increases strictly, so the
-iteration can neither cycle nor stall). In float64 the ratio test ignores multipliers
+its multiplier reaches zero first (in exact arithmetic the dual objective increases
+strictly on every step of positive length, so the iteration cannot cycle; in rounding,
+zero-length steps can, below). In float64 the ratio test ignores multipliers
 that stay within the dual tolerance of zero, as the optimality test does (a Harris-type
 ratio test, `_harris`): on degenerate problems (a face of minimisers with f* = 0, every
 multiplier 0 at the optimum, below the rounding level of F) blocking on their signs made the
