@@ -15,7 +15,9 @@ Sections (every peer is measured in the same run, on the same problems):
    warm start fed back; one kernel with `--xla-small-loops 1048576`), and daqp's C solver
    through its Python API on the same box problem.
 2. throughput: vmapped `solve_box_lsq` at batch sizes `--sizes`, float64 and float32, against a
-   Python loop over daqp (CPU), qpax (interior point, vmap) and jaxopt's BoxCDQP (vmap).
+   Python loop over daqp (CPU), qpax (interior point, vmap) and jaxopt's BoxCDQP (vmap). XLA runs
+   one program on one CPU core: with `--cpu-devices N` the batch is also split over N host devices
+   (`jax.shard_map`, one core each) and the daqp loop run in N processes.
 3. accuracy: every solver on `--acc-per-m` problems per m = 2..6 (mixed families, finite
    boxes), against the exact optimum of the problem as posed (`tests._problems.exact_optimum`,
    enumeration of the box's faces): the relative excess objective (f - f*) / max(f*, 1e-12 f(0));
@@ -203,11 +205,8 @@ def _peer_solvers(dt):
     return H, -(A.T @ b)
 
   try:
-    import daqp
-
-    def daqp_loop(A, b, lo, hi):
-      return np.stack([_daqp_solve(daqp, A[k], b[k], lo[k], hi[k]) for k in range(A.shape[0])])
-    peers["daqp (C, Python loop)"] = ("loop", daqp_loop)
+    import daqp  # noqa: F401
+    peers["daqp (C, Python loop)"] = ("loop", _daqp_loop)
   except ImportError:
     pass
   try:
@@ -234,6 +233,39 @@ def _peer_solvers(dt):
   except ImportError:
     pass
   return peers
+
+
+def _sharded(f, devices: int):
+  """(jit(shard_map(f)), put): the vmapped solve `f` with its batch split over the first `devices` devices
+  (each runs its slice: no communication), and the function placing a list of arrays so."""
+  import jax
+  from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+  if jax.device_count() < devices:
+    raise QpjaxError(f"--cpu-devices {devices}: jax sees {jax.device_count()} devices (XLA_FLAGS set before jax "
+                     "started elsewhere?)")
+  mesh = Mesh(np.asarray(jax.devices()[:devices]), ("batch",))
+  sharding = NamedSharding(mesh, P("batch"))
+  fs = jax.jit(jax.shard_map(f, mesh=mesh, in_specs=P("batch"), out_specs=P("batch")))
+  return fs, lambda arrays: [jax.device_put(v, sharding) for v in arrays]
+
+
+def _daqp_loop(A, b, lo, hi):
+  """daqp on each problem of a batch, one after the other (module level: process pools pickle it)."""
+  import daqp
+  return np.stack([_daqp_solve(daqp, A[k], b[k], lo[k], hi[k]) for k in range(A.shape[0])])
+
+
+def _daqp_processes(arrays, processes: int) -> float:
+  """Wall time of the daqp loop over `arrays` split into `processes` slices, one process each (started and
+  warmed up before the timing)."""
+  import concurrent.futures
+  import multiprocessing
+  parts = [[v[i::processes] for v in arrays] for i in range(processes)]
+  with concurrent.futures.ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn")) as pool:
+    list(pool.map(_daqp_loop, *zip(*[[v[:2] for v in p] for p in parts])))  # start, import daqp in each
+    t = time.perf_counter()
+    list(pool.map(_daqp_loop, *zip(*parts)))
+    return time.perf_counter() - t
 
 
 def control_loop(episodes: int, steps: int, seed: int = 0) -> dict:
@@ -461,6 +493,9 @@ class BenchSolverConfig:
   latency_reps: int = _S(3000, "single calls per latency row (0: skip)")
   xla_small_loops: int = _S(0, "set XLA's CPU small-loop hoisting threshold to this many bytes before jax starts "
                             "(qpjax.compile_control's one-kernel flag, e.g. 1048576; 0: leave XLA_FLAGS as it is)")
+  cpu_devices: int = _S(1, "CPU: also time the throughput batches split over this many host devices (XLA_FLAGS "
+                        "--xla_force_host_platform_device_count, set before jax starts; jax.shard_map), and the daqp "
+                        "loop in as many processes: XLA runs one program on one core (1: one device only)")
   peers: str = _S("auto", "'auto' (the installed ones), 'none'", choices=("auto", "none"))
   peer_max_batch: int = _S(16384, "largest batch timed for the jax peers (daqp loop: 2000 problems, rate)")
   stages: str = _S("default", "'default' (qpjax.solver.STAGES) or 'single' (no straggler compaction)",
@@ -490,7 +525,7 @@ def parse_args(argv=None) -> BenchSolverConfig:
     SystemExit(2): a malformed flag. QpjaxError: a bad --config file, a size or count out of range.
   """
   r = CLI.parse(argv)
-  r.at_least(sizes=1, iters=1, m=1, acc_per_m=1, repeats=1, latency_reps=0, peer_max_batch=1, control_episodes=0,
+  r.at_least(sizes=1, iters=1, m=1, cpu_devices=1, acc_per_m=1, repeats=1, latency_reps=0, peer_max_batch=1, control_episodes=0,
              control_steps=1, rows=1, rows_acc=1, rows_sizes=1)
   if not r.settings.sizes:
     raise QpjaxError(f"{r.where('sizes')}: no batch size given")
@@ -506,6 +541,9 @@ def _main(argv=None) -> int:
   if args.xla_small_loops:  # read when jax starts its CPU backend (below)
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_extra_options="
                                f"xla_cpu_small_while_loop_byte_threshold={args.xla_small_loops}").strip()
+  if args.cpu_devices > 1:  # host devices (the CPU backend only; read when jax starts)
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                               f" --xla_force_host_platform_device_count={args.cpu_devices}").strip()
 
   import jax
   jax.config.update("jax_enable_x64", True)
@@ -615,6 +653,7 @@ def _main(argv=None) -> int:
   thr = make_problems(rng, max(sizes), args.m)
   for d in tqdm(dtypes, desc="dtypes"):
     f = jax.jit(jax.vmap(lambda A, b, lo, hi: qpjax.solve_box_lsq(A, b, lo, hi, iters=K)))
+    multi = _sharded(f, args.cpu_devices) if args.cpu_devices > 1 and jax.default_backend() == "cpu" else None
     results["accuracy"][f"qpjax {d}"] = accuracy(lambda *a: f(*a)[0], d)
     for B in tqdm(sizes, desc=f"qpjax {d}", leave=False):
       a = [jnp.asarray(thr[k][:B].astype(d)) for k in ("A", "b", "lo", "hi")]
@@ -622,6 +661,15 @@ def _main(argv=None) -> int:
       it = np.asarray(f(*a)[1].iterations)
       results["throughput"].append(dict(solver="qpjax", dtype=d, B=B, per_s=B / ts, compile_s=tc,
                                         iters_mean=float(it.mean()), iters_max=int(it.max())))
+      if multi is not None and B % args.cpu_devices == 0:
+        fs, put = multi
+        a_s = put(a)
+        ts, tc = _best(fs, a_s, args.repeats)
+        same = all(np.array_equal(np.asarray(u), np.asarray(v))
+                   for u, v in zip(jax.tree.leaves(fs(*a_s)), jax.tree.leaves(f(*a))))
+        results["throughput"].append(dict(solver=f"qpjax, {args.cpu_devices} CPU devices (shard_map)", dtype=d,
+                                          B=B, per_s=B / ts, compile_s=tc, iters_mean=float(it.mean()),
+                                          iters_max=int(it.max()), same_as_one_device=same))
     for name, (kind, fp) in tqdm(peers.items(), desc="peers", leave=False):
       if kind == "loop" and d != "float64":
         continue
@@ -633,6 +681,14 @@ def _main(argv=None) -> int:
         for B in sizes:
           results["throughput"].append(dict(solver=name, dtype=d, B=B, per_s=Bt / ts, compile_s=None,
                                             note=f"rate of {Bt} problems"))
+        if multi is not None:
+          N = args.cpu_devices
+          a = [thr[k][:N * Bt] for k in ("A", "b", "lo", "hi")]
+          ts = _daqp_processes(a, N)
+          for B in sizes:
+            results["throughput"].append(dict(solver=f"daqp (C, Python loop), {N} processes", dtype=d, B=B,
+                                              per_s=N * Bt / ts, compile_s=None,
+                                              note=f"rate of {N} x {Bt} problems"))
       else:
         results["accuracy"][f"{name} {d}"] = accuracy(lambda *a: fp(*[jnp.asarray(v) for v in a]), d)
         for B in sizes:
@@ -684,6 +740,8 @@ def _main(argv=None) -> int:
          "| solver | dtype | B | problems/s | iterations mean / max | compile s |", "|---|---|---|---|---|---|"]
   for r in results["throughput"]:
     its = f"{r['iters_mean']:.2f} / {r['iters_max']}" if "iters_mean" in r else r.get("note", "")
+    if "same_as_one_device" in r:
+      its += "; bitwise the 1-device answers" if r["same_as_one_device"] else "; NOT the 1-device answers"
     md.append(f"| {r['solver']} | {r['dtype']} | {r['B']} | {r['per_s']:.3g} | {its} | "
               f"{'' if r['compile_s'] is None else format(r['compile_s'], '.1f')} |")
   md += ["", f"Accuracy: {5 * args.acc_per_m} problems (m = 2..6, mixed families, finite boxes) against "

@@ -32,6 +32,30 @@ def fits_exactly(rr: jax.Array, bb: jax.Array) -> jax.Array:
   return rr <= (rtol * rtol) * jnp.maximum(bb, jnp.finfo(rr.dtype).tiny)
 
 
+def _varying_axes(x) -> frozenset:
+  """The manual mesh axes that x varies over inside `jax.shard_map` (empty outside it)."""
+  t = jax.typeof(x)
+  mat = getattr(t, "manual_axis_type", None)  # jax 0.11; older versions: aval.vma
+  return frozenset(mat.varying if mat is not None else getattr(t, "vma", ()))
+
+
+def loop_carry(init, *data):
+  """`init`, the initial carry of a `lax.while_loop`, cast to the varying manual axes of everything the
+  loop reads (`init` and `data`). Under `jax.shard_map` (with its default check_vma) a value is typed by the
+  mesh axes it varies over; a carry that starts as a constant (a zero count, an empty mask) but is updated
+  from the sharded data would change type in the loop, which `while_loop` refuses. Outside shard_map no
+  value varies and `init` is returned as it is."""
+  axes = frozenset().union(*map(_varying_axes, jax.tree.leaves((init, data))))
+  if not axes:
+    return init
+
+  def cast(x):
+    missing = tuple(sorted(axes - _varying_axes(x)))
+    return jax.lax.pcast(x, missing, to="varying") if missing else x
+
+  return jax.tree.map(cast, init)
+
+
 def check_period(h) -> None:
   """Raise at construction if a concrete control period is not a positive finite number."""
   if isinstance(h, jax.core.Tracer):
