@@ -525,8 +525,8 @@ def parse_args(argv=None) -> BenchSolverConfig:
     SystemExit(2): a malformed flag. QpjaxError: a bad --config file, a size or count out of range.
   """
   r = CLI.parse(argv)
-  r.at_least(sizes=1, iters=1, m=1, cpu_devices=1, acc_per_m=1, repeats=1, latency_reps=0, peer_max_batch=1, control_episodes=0,
-             control_steps=1, rows=1, rows_acc=1, rows_sizes=1)
+  r.at_least(sizes=1, iters=1, m=1, cpu_devices=1, acc_per_m=1, repeats=1, latency_reps=0, peer_max_batch=1,
+             control_episodes=0, control_steps=1, rows=1, rows_acc=1, rows_sizes=1)
   if not r.settings.sizes:
     raise QpjaxError(f"{r.where('sizes')}: no batch size given")
   if max(r.settings.rows, default=0) > 16:
