@@ -574,6 +574,7 @@ def _sanitize(A, b, lo, hi, w, x0):
   An infinite bound is a missing bound; an inverted box is taken as the single point lo."""
   finite = la.vall(la.vall(jnp.isfinite(A))) & la.vall(jnp.isfinite(b)) & la.vall(jnp.isfinite(w))
   finite = finite & ~la.vany(jnp.isnan(lo)) & ~la.vany(jnp.isnan(hi))
+  finite = la.barrier(finite, A.ndim > 2)  # once per problem (fused, each use would recompute it)
   lo = jnp.where(jnp.isnan(lo), -jnp.inf, lo)
   hi = jnp.where(jnp.isnan(hi), jnp.inf, hi)
   hi = jnp.maximum(hi, lo)
