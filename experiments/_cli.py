@@ -46,6 +46,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 import types as _types
 import typing
@@ -85,6 +86,26 @@ def warn(prog: str, msg: str) -> None:
     tqdm.write(line, file=sys.stderr)
   except ImportError:
     print(line, file=sys.stderr)
+
+
+def host_devices(n: int, prog: str) -> None:
+  """Ask XLA's CPU backend for `n` host devices (XLA_FLAGS --xla_force_host_platform_device_count), one per
+  core: XLA runs one program on one CPU core, and a batch split over host devices (`jax.shard_map`) runs on
+  all of them. XLA reads the flag when jax starts its backends: n <= 1 does nothing, and once they are
+  started (a program called in-process after other jax work) the device count stays, with a warning.
+  Other backends (GPU) are unaffected; their devices are used as they are."""
+  if n <= 1:
+    return
+  try:
+    from jax._src import xla_bridge
+    started = xla_bridge.backends_are_initialized()
+  except (ImportError, AttributeError):
+    started = False
+  if started:
+    warn(prog, f"--cpu-devices {n}: jax has started already, its device count stays")
+    return
+  flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "xla_force_host_platform_device_count" not in f]
+  os.environ["XLA_FLAGS"] = " ".join(flags + [f"--xla_force_host_platform_device_count={n}"])
 
 
 def _kind(t) -> str:

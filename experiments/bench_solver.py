@@ -541,9 +541,7 @@ def _main(argv=None) -> int:
   if args.xla_small_loops:  # read when jax starts its CPU backend (below)
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_extra_options="
                                f"xla_cpu_small_while_loop_byte_threshold={args.xla_small_loops}").strip()
-  if args.cpu_devices > 1:  # host devices (the CPU backend only; read when jax starts)
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                               f" --xla_force_host_platform_device_count={args.cpu_devices}").strip()
+  _cli.host_devices(args.cpu_devices, PROG)
 
   import jax
   jax.config.update("jax_enable_x64", True)

@@ -124,6 +124,9 @@ class SweepConfig:
   obstacles: bool = _S(False, "measure every episode's closest approach of the arm's links to the obstacle scene's "
                        "table and wall (envs.distance; the simulator never touches them): the report's "
                        "penetration column; the dist rows keep the links off them")
+  cpu_devices: int = _S(1, "CPU: split every chunk over this many host devices, one per core (XLA runs one "
+                        "program on one core; 0: one per core). Results equal a one-device run to rounding, "
+                        "not bitwise (the per-device batch changes XLA's vectorisation)")
   compile_workers: int = _S(2, "parallel compiles (the sampler beside the episode programs)")
   programs: int = _S(1, "episode programs the controllers are grouped into (1: one program for all, the least "
                      "compile work; more: smaller programs that compile in parallel where cores are free)")
@@ -244,7 +247,7 @@ def parse_args(argv=None) -> SweepConfig:
   if a.preset == "mixture":
     from envs import sampling as _sampling
     samp = {**_sampling.MIXTURE, **samp}
-  r.at_least(episodes=1, steps=1, chunk=1, substeps=0, compile_workers=1, programs=1, max_chunks=0,
+  r.at_least(episodes=1, steps=1, chunk=1, substeps=0, cpu_devices=0, compile_workers=1, programs=1, max_chunks=0,
              num_processes=1, process_id=0)
   if not (math.isfinite(a.tol_px) and a.tol_px > 0):
     raise QpjaxError(f"{r.where('tol_px')} must be > 0, got {a.tol_px}")
@@ -541,6 +544,7 @@ def setup(args: SweepConfig) -> Setup:
   Raises:
     QpjaxError: a bad controller name or sampling value.
   """
+  _cli.host_devices(args.cpu_devices or os.cpu_count() or 1, PROG)
   import jax
   if args.distributed:
     from envs import sharding as _sh

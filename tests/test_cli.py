@@ -224,6 +224,8 @@ def test_program_presets(tmp_path):
     ("bench_solver", ["--rows", "4,17"], ("--rows must be <= 16",)),
     ("paper_scenes", ["--samples", "0"], ("--samples must be >= 1",)),
     ("sweep", ["--episodes", "0"], ("--episodes must be >= 1",)),
+    ("sweep", ["--cpu-devices", "-1"], ("--cpu-devices must be >= 0",)),
+    ("bench_solver", ["--cpu-devices", "0"], ("--cpu-devices must be >= 1",)),
     ("obstacles", ["--controllers", "wln@dist"], ("--controllers wln@dist", "need the QP controller")),
     ("obstacles", ["--controllers", "qp@lag+dist"], ("--controllers qp@lag+dist", "rows models only")),
     ("sweep", ["--controllers", "qp@fov+dist+fov"], ("--controllers qp@fov+dist+fov", "'fov' is repeated")),
@@ -239,6 +241,23 @@ def test_program_bad_input_one_line(name, argv, words, capsys, tmp_path):
   assert len(err) == 1 and err[0].startswith(f"python -m experiments.{name}: error: "), err
   for w in words:
     assert w in err[0], (w, err[0])
+
+
+def test_host_devices(monkeypatch, capsys):
+  """--cpu-devices: the XLA flag replaces an earlier device count and keeps the other flags, before jax starts its
+  backends; after, the count stays and one warning says so; n <= 1 touches nothing."""
+  from jax._src import xla_bridge
+  monkeypatch.setenv("XLA_FLAGS", "--xla_foo=1 --xla_force_host_platform_device_count=4")
+  monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: False)
+  _cli.host_devices(1, "prog")
+  assert _cli.os.environ["XLA_FLAGS"] == "--xla_foo=1 --xla_force_host_platform_device_count=4"
+  _cli.host_devices(2, "prog")
+  assert _cli.os.environ["XLA_FLAGS"] == "--xla_foo=1 --xla_force_host_platform_device_count=2"
+  monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: True)
+  _cli.host_devices(3, "prog")
+  assert _cli.os.environ["XLA_FLAGS"] == "--xla_foo=1 --xla_force_host_platform_device_count=2"
+  err = capsys.readouterr().err.splitlines()
+  assert len(err) == 1 and err[0].startswith("prog: warning: --cpu-devices 3"), err
 
 
 # Documented command lines that name flags of older versions of a program (kept as the record of how a figure
