@@ -56,6 +56,14 @@ def loop_carry(init, *data):
   return jax.tree.map(cast, init)
 
 
+def zero_tangent(x):
+  """The tangent of a non-float output x of a `jax.custom_jvp` rule: float0 zeros of x's shape, varying over
+  x's manual mesh axes under `jax.shard_map` (as its check of the tangent's type asks)."""
+  z = np.zeros(np.shape(x), dtype=jax.dtypes.float0)
+  axes = tuple(sorted(_varying_axes(x)))
+  return jax.lax.pcast(z, axes, to="varying") if axes else z
+
+
 def check_period(h) -> None:
   """Raise at construction if a concrete control period is not a positive finite number."""
   if isinstance(h, jax.core.Tracer):

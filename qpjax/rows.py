@@ -85,7 +85,7 @@ import numpy as np
 
 from qpjax import solver as _box
 from qpjax.errors import QpjaxError
-from qpjax.numerics import loop_carry
+from qpjax.numerics import loop_carry, zero_tangent
 
 DEFAULT_ITERS = 100  # per phase
 EPS = {"float64": 1e-12, "float32": 1e-6}  # proximal weight (refined away)
@@ -625,10 +625,7 @@ def _solve_jvp(iters1, iters2, primals, tangents):
   _, dx = jax.jvp(lambda *a: _final(*a, o), primals[:8], tangents[:8])
   dx = jnp.where(o.bad, 0.0, dx)
   z = jnp.zeros_like
-
-  def f0(v):
-    return np.zeros(np.shape(v), dtype=jax.dtypes.float0)
-
+  f0 = zero_tangent
   tan = _Out(dx, f0(o.at_lo), f0(o.at_hi), f0(o.act), z(o.nu), f0(o.relaxed), z(o.viol),
              z(o.objective), z(o.residual), f0(o.it), f0(o.conv), f0(o.bad), z(o.y1), f0(o.fl1),
              f0(o.fu1), f0(o.act1), z(o.nu1), z(o.z2))

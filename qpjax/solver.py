@@ -97,7 +97,7 @@ import numpy as np
 
 from qpjax import _linalg as la
 from qpjax.errors import QpjaxError
-from qpjax.numerics import fits_exactly, loop_carry
+from qpjax.numerics import fits_exactly, loop_carry, zero_tangent
 
 EPS_FLOOR = {"float64": 1e-12, "float32": 1e-5}
 DEFAULT_EPS = EPS_FLOOR["float64"]
@@ -682,10 +682,6 @@ def _solve(A, b, lo, hi, w, eps, damping, al, au, x0, iters, warm):
 _solve_jit = jax.jit(_solve, static_argnums=(10, 11))
 
 
-def _float0_like(x):
-  return np.zeros(np.shape(x), dtype=jax.dtypes.float0)
-
-
 @_solve.defjvp
 def _solve_jvp(iters, warm, primals, tangents):
   o = _iterate(iters, warm)(*primals)
@@ -697,7 +693,7 @@ def _solve_jvp(iters, warm, primals, tangents):
   _, dx = jax.jvp(final, primals[:7], tangents[:7])
   dx = jnp.where(o.bad, 0.0, dx)
   zero = jnp.zeros_like
-  f0 = _float0_like
+  f0 = zero_tangent
   return o, _Out(dx, f0(o.at_lo), f0(o.at_hi), f0(o.it), f0(o.conv), zero(o.residual),
                  zero(o.objective), f0(o.exact), zero(o.zbar), f0(o.bad))
 

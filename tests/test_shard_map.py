@@ -1,6 +1,7 @@
 """The solvers inside `jax.shard_map` (a user's data-parallel program), with shard_map's default type check
 of the varying mesh axes (check_vma): the solvers' while loops start from constants (an iteration count,
-empty masks) that the sharded data then update (`qpjax.numerics.loop_carry`)."""
+empty masks) that the sharded data then update (`qpjax.numerics.loop_carry`), and their derivative rules
+return float0 tangents for the integer and boolean outputs (`qpjax.numerics.zero_tangent`)."""
 
 import jax
 import jax.numpy as jnp
@@ -23,11 +24,19 @@ def _solve(A, b, lo, hi, G, g):
   return x_box, i_box.iterations, x_rows, i_rows.iterations
 
 
-def _sharded(data):
-  """jit(shard_map(vmap(_solve))) over a one-device mesh (the type check does not depend on the device
-  count) and the data placed on it."""
+def _loss(A, b, lo, hi, G, g):
+  """Squared norm of both solvers' answers: its gradient goes through their custom_jvp rules, whose tangents
+  (float0 ones for the integer and boolean outputs too) must have the primals' type."""
+  box = jax.vmap(lambda *a: qpjax.solve_box_lsq(*a)[0])(A, b, lo, hi)
+  rows = jax.vmap(lambda *a: qpjax.solve_lsq(*a)[0])(A, b, lo, hi, G, g)
+  return jnp.sum(box ** 2) + jnp.sum(rows ** 2)
+
+
+def _sharded(data, fn=None):
+  """jit(shard_map(fn)) (default vmap(_solve)) over a one-device mesh (the type check does not depend on the
+  device count) and the data placed on it."""
   mesh = Mesh(np.asarray(jax.devices()[:1]), ("batch",))
-  fn = jax.jit(jax.shard_map(jax.vmap(_solve), mesh=mesh, in_specs=P("batch"), out_specs=P("batch")))
+  fn = jax.jit(jax.shard_map(fn or jax.vmap(_solve), mesh=mesh, in_specs=P("batch"), out_specs=P("batch")))
   return fn, [jax.device_put(jnp.asarray(v), NamedSharding(mesh, P("batch"))) for v in data]
 
 
@@ -39,6 +48,25 @@ def test_solvers_under_shard_map():
   ref = jax.jit(jax.vmap(_solve))(*data)
   for o, r in zip(out, ref):
     np.testing.assert_array_equal(np.asarray(o), np.asarray(r))
+
+
+def test_gradient_under_shard_map():
+  """The gradient of both solvers' answers with respect to b inside shard_map (each shard: the loss of its own
+  problems) against central differences of the same compiled program's values."""
+  data = _problems(8)
+
+  def value_and_grad(A, b, *rest):
+    value, grad = jax.value_and_grad(lambda b: _loss(A, b, *rest))(b)
+    return value[None], grad  # one loss per shard
+
+  fn, sharded = _sharded(data, value_and_grad)
+  _, grad = fn(*sharded)
+  d = np.random.default_rng(1).standard_normal(data[1].shape)
+  h = 1e-6
+  b_at = lambda s: jax.device_put(data[1] + s * h * d, sharded[1].sharding)  # the same program
+  loss_at = lambda s: float(jnp.sum(fn(sharded[0], b_at(s), *sharded[2:])[0]))
+  fd = (loss_at(1.0) - loss_at(-1.0)) / (2 * h)
+  np.testing.assert_allclose(float(jnp.sum(grad * d)), fd, rtol=1e-6, atol=1e-8)
 
 
 def test_staged_batches_trace_under_shard_map(monkeypatch):
