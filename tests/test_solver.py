@@ -214,31 +214,35 @@ def test_free_motion_is_the_pseudo_inverse():
   cases = ((rng.standard_normal((4, 7)), 1e-7),  # redundant, reachable
            (rng.standard_normal((7, 7)) * np.logspace(0, -3, 7), 1e-9),  # unique
            (rng.standard_normal((5, 2)) @ rng.standard_normal((2, 7)), 1e-3))  # singular
+  # every case padded with zero rows to 7 x 7 (the same problem: zero rows add nothing to ||A x - b||),
+  # so one program serves them all
+  pad = lambda A, b: (np.pad(A, ((0, 7 - len(A)), (0, 0))), np.pad(b, (0, 7 - len(b))))
   solve = jax.jit(lambda A, b, lo, hi, eps: qpjax.solve_box_lsq(A, b, lo, hi, eps=eps))
   for A, rtol in cases:
     b = rng.standard_normal(A.shape[0])
     ref = np.linalg.pinv(A, rcond=1e-10) @ b
     for eps in (0.0, solver.DEFAULT_EPS):
-      x, info = solve(A, b, -1e3 * np.ones(7), 1e3 * np.ones(7), eps)
+      x, info = solve(*pad(A, b), -1e3 * np.ones(7), 1e3 * np.ones(7), eps)
       np.testing.assert_allclose(np.asarray(x), ref, atol=rtol * np.abs(ref).max())
       f_ref = 0.5 * np.sum((A @ ref - b) ** 2)
       assert float(info.objective) <= f_ref + 1e-12 * (f_ref + 0.5 * b @ b)
       assert not info.at_lower.any() and not info.at_upper.any()
   A, b = cases[0][0], rng.standard_normal(4)
-  x, info = solve(A, b, -np.inf * np.ones(7), np.inf * np.ones(7), 0.0)  # infinite bounds
+  x, info = solve(*pad(A, b), -np.inf * np.ones(7), np.inf * np.ones(7), 0.0)  # infinite bounds
   np.testing.assert_allclose(np.asarray(x), np.linalg.pinv(A) @ b, atol=1e-8)
   assert bool(info.exact) and bool(info.converged)
 
 
-def test_one_problem_and_batched_paths_agree(problems):
+def test_one_problem_and_batched_paths_agree(problems, solve64):
   """One problem (trailing axes of size 1) and a batch (chunked on the CPU) run the
   same iteration to the same optimum; the same point where the optimum is unique (free
-  columns of full rank)."""
+  columns of full rank). The batch is topped up with family problems to the warm-start test's
+  batch size (one compilation for both)."""
   A, b, lo, hi, fam, x_ref, f_ref = (v[::20] for v in problems)
   f1 = jax.jit(lambda *a: qpjax.solve_box_lsq(*a))
-  fb = jax.jit(jax.vmap(lambda *a: qpjax.solve_box_lsq(*a)))
-  xb, ib = fb(A, b, lo, hi)
-  xb = np.asarray(xb)
+  k, fill = len(A), len(problems[0]) // 2 - len(A)
+  xb, ib = _cold(solve64, *(np.concatenate([v, w[:fill]]) for v, w in zip((A, b, lo, hi), problems[:4])))
+  xb, ib = xb[:k], jax.tree.map(lambda v: v[:k], ib)
   x1 = np.stack([np.asarray(f1(A[i], b[i], lo[i], hi[i])[0]) for i in range(len(A))])
   assert np.all(objective_error(A, b, x1, f_ref) <= TOL)
   assert np.all(objective_error(A, b, xb, f_ref) <= TOL)
@@ -308,8 +312,8 @@ def test_jvp_and_grad_match_finite_differences():
   A = rng.standard_normal((4, 7)); b = 3 * rng.standard_normal(4)
   lo = -0.4 * np.ones(7); hi = 0.5 * np.ones(7)
   x_of = jax.jit(lambda A, b, lo, hi: qpjax.solve_box_lsq(A, b, lo, hi)[0])
-  x, info = qpjax.solve_box_lsq(A, b, lo, hi)
-  assert info.at_lower.any() or info.at_upper.any()  # some bounds active
+  x = np.asarray(x_of(A, b, lo, hi))
+  assert np.any((x == lo) | (x == hi))  # some bounds active (the solver returns them exactly)
   primal = (A, b, lo, hi)
   d = tuple(rng.standard_normal(np.shape(v)) for v in primal)
   h = 1e-6
@@ -320,16 +324,18 @@ def test_jvp_and_grad_match_finite_differences():
   w = rng.standard_normal(7)
   g = jax.jit(jax.grad(lambda *p: jnp.dot(w, x_of(*p)), argnums=(0, 1, 2, 3)))(*primal)
   assert abs(sum(float(jnp.sum(gi * di)) for gi, di in zip(g, d)) - float(w @ fd)) < 1e-5
-  jac = jax.jacfwd(lambda v: x_of(A, v, lo, hi))(jnp.asarray(b))
+  jac_fwd = jax.jit(jax.jacfwd(x_of, argnums=1))  # d x / d b; the box is an argument: one program for both
+  jac_rev = jax.jit(jax.jacrev(x_of, argnums=1))  # uses below
+  jac = jac_fwd(A, b, lo, hi)
   assert jac.shape == (7, 4) and np.all(np.isfinite(np.asarray(jac)))
   gb = jax.vmap(jax.grad(lambda v: jnp.dot(w, x_of(A, v, lo, hi))))(jnp.stack([b, 0.5 * b]))
   np.testing.assert_allclose(np.asarray(gb[0]), np.asarray(g[1]), rtol=1e-9, atol=1e-12)
   # a redundant task in free motion: x = A^+ b, whose derivative is A^+ (the minimiser is
   # not unique; the answer follows the least-norm centre along null(A))
   big = 1e3 * np.ones(7)
-  jb = jax.jacfwd(lambda v: x_of(A, v, -big, big))(jnp.asarray(0.01 * b))
+  jb = jac_fwd(A, 0.01 * b, -big, big)
   np.testing.assert_allclose(np.asarray(jb), np.linalg.pinv(A), atol=1e-6)
-  ja = jax.jacrev(lambda v: x_of(A, v, -big, big))(jnp.asarray(0.01 * b))
+  ja = jac_rev(A, 0.01 * b, -big, big)
   np.testing.assert_allclose(np.asarray(ja), np.linalg.pinv(A), atol=1e-6)
 
 
