@@ -324,8 +324,7 @@ def test_jvp_and_grad_match_finite_differences():
   w = rng.standard_normal(7)
   g = jax.jit(jax.grad(lambda *p: jnp.dot(w, x_of(*p)), argnums=(0, 1, 2, 3)))(*primal)
   assert abs(sum(float(jnp.sum(gi * di)) for gi, di in zip(g, d)) - float(w @ fd)) < 1e-5
-  jac_fwd = jax.jit(jax.jacfwd(x_of, argnums=1))  # d x / d b; the box is an argument: one program for both
-  jac_rev = jax.jit(jax.jacrev(x_of, argnums=1))  # uses below
+  jac_fwd = jax.jit(jax.jacfwd(x_of, argnums=1))  # d x / d b; the box is an argument: one program for both boxes
   jac = jac_fwd(A, b, lo, hi)
   assert jac.shape == (7, 4) and np.all(np.isfinite(np.asarray(jac)))
   gb = jax.vmap(jax.grad(lambda v: jnp.dot(w, x_of(A, v, lo, hi))))(jnp.stack([b, 0.5 * b]))
@@ -335,7 +334,7 @@ def test_jvp_and_grad_match_finite_differences():
   big = 1e3 * np.ones(7)
   jb = jac_fwd(A, 0.01 * b, -big, big)
   np.testing.assert_allclose(np.asarray(jb), np.linalg.pinv(A), atol=1e-6)
-  ja = jac_rev(A, 0.01 * b, -big, big)
+  ja = jax.jit(jax.jacrev(x_of, argnums=1))(A, 0.01 * b, -big, big)
   np.testing.assert_allclose(np.asarray(ja), np.linalg.pinv(A), atol=1e-6)
 
 
