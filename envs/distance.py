@@ -58,6 +58,7 @@ import numpy as np
 
 from envs import multibody, robots
 from qpjax.errors import QpjaxError
+from qpjax.numerics import match_varying
 
 # The obstacle scene (world frame [m]): name -> (centre, half sizes) of axis-aligned boxes.
 TABLE = ((0.55, -0.50, 0.38), (0.45, 0.30, 0.02))  # a side table: x 0.10..1.00, y -0.80..-0.20, top z 0.40
@@ -262,11 +263,12 @@ def _golden_min(f, shape, dtype):
     t1, t2 = hi - _INVPHI * (hi - lo), lo + _INVPHI * (hi - lo)
     left = f(t1) <= f(t2)
     return jnp.where(left, lo, t1), jnp.where(left, t2, hi)
-  lo, hi = jax.lax.fori_loop(0, GOLDEN_ITERS, body, (jnp.zeros(shape, dtype), jnp.ones(shape, dtype)))
-  t = 0.5 * (lo + hi)
   ends = (jnp.zeros(shape, dtype), jnp.ones(shape, dtype))
+  f0 = f(ends[0])  # typed as the data f reads (under jax.shard_map), so is the bracket
+  lo, hi = jax.lax.fori_loop(0, GOLDEN_ITERS, body, match_varying(ends, f0))
+  t = 0.5 * (lo + hi)
   # the ends exactly where they are the minimum (the search's bracket never reaches them)
-  t = jnp.where(f(ends[0]) <= f(t), ends[0], t)
+  t = jnp.where(f0 <= f(t), ends[0], t)
   return jnp.where(f(ends[1]) < f(t), ends[1], t)
 
 

@@ -158,7 +158,10 @@ def servo_lag_model(robot: Robot, *, coupled: bool = True, drift: bool = True, s
     tau = T if coupled else jnp.diagonal(T)
     out = dict(lag=tau, qd_meas=state.qd)
     if drift:
-      d = state.data
+      d = getattr(state, "data", None)
+      if d is None:
+        raise QpjaxError("servo_lag_model(drift=True) needs the dynamic plant's state (envs.plants.dynamic_plant): "
+                         "its disturbance observer reads the last physics step's acceleration and command")
       out["drift"] = (tau @ d.qacc if coupled else tau * d.qacc) + d.qvel - d.ctrl
     return out
 

@@ -37,7 +37,7 @@ from envs import multibody
 from envs.robots import Robot, with_payload
 from qpjax.errors import QpjaxError
 from qpjax.limits import JointLimits
-from qpjax.numerics import safe_div
+from qpjax.numerics import match_varying, safe_div
 
 INTEGRATIONS = ("hold", "ramp")
 
@@ -254,7 +254,7 @@ def dynamic_period(model: mjx.Model, data: multibody.StepData, qd_cmd: jax.Array
       sat = sat | torque_saturated(d.qfrc_actuator, tl)
     return (d, jnp.maximum(top, d.qpos), jnp.minimum(bottom, d.qpos), sat), None
 
-  c0 = (data._replace(ctrl=u), data.qpos, data.qpos, jnp.zeros(data.qpos.shape, bool))
+  c0 = match_varying((data._replace(ctrl=u), data.qpos, data.qpos, jnp.zeros(data.qpos.shape, bool)), data, u, model.opt.timestep)
   (data, top, bottom, sat), _ = jax.lax.scan(body, c0, None, length=n_substeps)
   return data, top, bottom, sat
 

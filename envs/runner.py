@@ -39,7 +39,7 @@ from envs.plants import Plant, PlantParams, kinematic_plant
 from qpjax import servo
 from qpjax.errors import QpjaxError
 from qpjax.limits import JointLimits
-from qpjax.numerics import all_finite, safe_div
+from qpjax.numerics import all_finite, match_varying, safe_div
 
 
 @jax.tree_util.register_dataclass
@@ -310,11 +310,11 @@ def control_step(scene: ibvs.IbvsScene, controller: Callable, plant: Plant, limi
     def branch(spec):
       def run(_):
         qd, info = command(spec)
-        return qd, SwitchInfo(jnp.asarray(info.fallback, bool))
+        return match_varying((qd, SwitchInfo(jnp.asarray(info.fallback, bool))), A, b)
       return run
 
     def hold(_):  # pads a one-controller switch (never chosen by a valid index): see `Switch`
-      return jnp.asarray(qd_cmd, obs.s.dtype), SwitchInfo(jnp.ones((), bool))
+      return match_varying((jnp.asarray(qd_cmd, obs.s.dtype), SwitchInfo(jnp.ones((), bool))), A, b)
 
     branches = [branch(c) for c in controller.specs]
     branches += [hold] if len(branches) == 1 else []
@@ -467,6 +467,7 @@ def run_episode(scene: ibvs.IbvsScene, controller: Callable, ep: Episode, *, T: 
 
   c0 = _Carry(plant=plant.init(ep.q0, params), qd_cmd=jnp.zeros(n, dtype=s0.dtype), s_prev=s0, key=ep.key,
               acc=_acc_init(n, k, T, s0.dtype))
+  c0 = match_varying(c0, ep)  # constants of the carry typed as the episode's data (under jax.shard_map)
   ts = jnp.arange(T, dtype=jnp.int32)
   if stride:
     def chunk(c, tt):

@@ -74,10 +74,14 @@ def global_array(x: np.ndarray, mesh: Mesh) -> jax.Array:
 
 def shard_batched(fn: Callable, mesh: Mesh, *, n_replicated: int = 0) -> Callable:
   """jit(shard_map(fn)): `fn(*replicated, *batched)` maps batched pytrees (leading axis split) to a pytree
-  whose every leaf has the leading axis split. The first `n_replicated` arguments are replicated."""
+  whose every leaf has the leading axis split. The first `n_replicated` arguments are replicated.
+
+  shard_map's type check of the varying mesh axes stays on (its default check_vma): a loop carry or switch branch
+  in `fn` that starts as a constant and meets the sharded data must be typed as the data
+  (`qpjax.numerics.match_varying`), as the solvers, plants, runner and distance rows do."""
   def wrapped(*args):
     in_specs = tuple([P()] * n_replicated + [P(AXIS)] * (len(args) - n_replicated))
-    return jax.shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=P(AXIS), check_vma=False)(*args)
+    return jax.shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=P(AXIS))(*args)
   return jax.jit(wrapped)
 
 

@@ -166,10 +166,11 @@ def _rows_registry() -> dict:
   return {**{n: fov.make_rows_model for n in fov.ROWS_MODELS}, **{n: distance.make_rows_model for n in distance.ROWS_MODELS}}
 
 
-def check_controllers(names, where: str = "--controllers") -> None:
+def check_controllers(names, where: str = "--controllers", plant: str | None = None) -> None:
   """Controller names: `qpjax.CONTROLLERS` keys, optionally '@' + at most one limits model, one servo model and
   any distinct rows models joined by '+' (servo and rows models with the QP controller only; several rows
-  models are stacked, `envs.runner.stack_rows`).
+  models are stacked, `envs.runner.stack_rows`; servo models with the dynamic plant only: `plant` = the
+  --plant given, None for a program without one).
 
   Raises:
     QpjaxError: naming `where` (the flag or config field) and the bad name.
@@ -192,6 +193,9 @@ def check_controllers(names, where: str = "--controllers") -> None:
       if kind in kinds and qpjax.CONTROLLERS[ctrl] is not qpjax.qp_control:
         given = kinds[kind] if isinstance(kinds[kind], str) else "+".join(kinds[kind])
         raise QpjaxError(f"{where} {n}: {kind} models ({given}) need the QP controller")
+    if "servo" in kinds and plant == "kinematic":
+      raise QpjaxError(f"{where} {n}: the servo model {kinds['servo']!r} describes the velocity servos of the "
+                       "dynamic plant; the kinematic plant has none (use --plant dynamic)")
 
 
 def model_kinds(spec, where="model spec", known=""):
@@ -257,7 +261,7 @@ def parse_args(argv=None) -> SweepConfig:
   a = dataclasses.replace(a, sampling=samp, set=(),
                           distributed=a.distributed or any(v is not None for v in launch))
   if not a.report_only:
-    check_controllers([c for c in a.controllers.split(",") if c])
+    check_controllers([c for c in a.controllers.split(",") if c], plant=a.plant)
   return a
 
 

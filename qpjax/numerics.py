@@ -39,21 +39,24 @@ def _varying_axes(x) -> frozenset:
   return frozenset(mat.varying if mat is not None else getattr(t, "vma", ()))
 
 
-def loop_carry(init, *data):
-  """`init`, the initial carry of a `lax.while_loop`, cast to the varying manual axes of everything the
-  loop reads (`init` and `data`). Under `jax.shard_map` (with its default check_vma) a value is typed by the
-  mesh axes it varies over; a carry that starts as a constant (a zero count, an empty mask) but is updated
-  from the sharded data would change type in the loop, which `while_loop` refuses. Outside shard_map no
-  value varies and `init` is returned as it is."""
-  axes = frozenset().union(*map(_varying_axes, jax.tree.leaves((init, data))))
+def match_varying(tree, *data):
+  """`tree` cast to the varying manual mesh axes of everything it is combined with (`tree` and `data`).
+
+  Under `jax.shard_map` (with its default check_vma) a value is typed by the mesh axes it varies over. Two
+  places need equal types where a constant meets sharded data: the initial carry of a loop (`lax.while_loop`,
+  `lax.scan`, `lax.fori_loop`: a zero count, an empty mask, a zero velocity that the loop then updates from the
+  data would change type, which the loop refuses) and the branches of `lax.switch` / `lax.cond` (a branch that
+  returns a constant against one that computes from the data). Outside shard_map no value varies and `tree`
+  is returned as it is."""
+  axes = frozenset().union(*map(_varying_axes, jax.tree.leaves((tree, data))))
   if not axes:
-    return init
+    return tree
 
   def cast(x):
     missing = tuple(sorted(axes - _varying_axes(x)))
     return jax.lax.pcast(x, missing, to="varying") if missing else x
 
-  return jax.tree.map(cast, init)
+  return jax.tree.map(cast, tree)
 
 
 def zero_tangent(x):

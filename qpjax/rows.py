@@ -85,7 +85,7 @@ import numpy as np
 
 from qpjax import solver as _box
 from qpjax.errors import QpjaxError
-from qpjax.numerics import loop_carry, zero_tangent
+from qpjax.numerics import match_varying, zero_tangent
 
 DEFAULT_ITERS = 100  # per phase
 EPS = {"float64": 1e-12, "float32": 1e-6}  # proximal weight (refined away)
@@ -338,7 +338,7 @@ def _phase_step(ph: _Phase, s: _St) -> _St:
 def _loop(ph: _Phase, s: _St, lim) -> _St:
   """Iterate one problem until it is converged or has run `lim` iterations (in all)."""
   return jax.lax.while_loop(lambda s: ~s.conv & (s.it < lim), lambda s: _phase_step(ph, s),
-                            loop_carry(s, ph, lim))
+                            match_varying(s, ph, lim))
 
 
 # A vmapped batch (of at least _MIN_STAGED problems) runs each phase in two stages, as
@@ -370,7 +370,7 @@ def _staged(ph: _Phase, s: _St, iters: int) -> _St:
     sub = run(jax.tree.map(take, ph), sub, jnp.minimum(sub.it + ROUND, iters))
     return jax.tree.map(lambda v, u: v.at[idx].set(u, mode="drop"), s, sub)
 
-  return jax.lax.while_loop(lambda s: jnp.any(todo(s)), body, loop_carry(s, ph))
+  return jax.lax.while_loop(lambda s: jnp.any(todo(s)), body, match_varying(s, ph))
 
 
 @functools.lru_cache(maxsize=None)

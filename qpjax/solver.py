@@ -97,7 +97,7 @@ import numpy as np
 
 from qpjax import _linalg as la
 from qpjax.errors import QpjaxError
-from qpjax.numerics import fits_exactly, loop_carry, zero_tangent
+from qpjax.numerics import fits_exactly, match_varying, zero_tangent
 
 EPS_FLOOR = {"float64": 1e-12, "float32": 1e-5}
 DEFAULT_EPS = EPS_FLOOR["float64"]
@@ -415,7 +415,7 @@ def _run(p: _Problem, tol: _Tol, s: _State, iters: int) -> _State:
   """Iterate until every problem is converged or has run `iters` iterations."""
   todo = lambda s: ~s.conv & (s.it < iters)
   return jax.lax.while_loop(lambda s: jnp.any(todo(s)), lambda s: _step(p, tol, s, todo(s)),
-                            loop_carry(s, p, tol))
+                            match_varying(s, p, tol))
 
 
 def _iterate_impl(A, b, lo, hi, w, eps, damping, al, au, x0, iters, warm):
@@ -520,7 +520,7 @@ def _staged(args, iters: int, chunk, warm: bool):
       s_sub = _chunked(lambda a, t, s0: _run(prob(a), t, s0, k), sub, chunk)
       return jax.tree.map(lambda v, u: v.at[idx].set(u, mode="drop"), s, s_sub)
 
-    s = jax.lax.while_loop(lambda s, todo=todo: jnp.any(todo(s)), round_, loop_carry(s, clean, tol))
+    s = jax.lax.while_loop(lambda s, todo=todo: jnp.any(todo(s)), round_, match_varying(s, clean, tol))
   return _chunked(lambda a, s0: _output(prob(a), a[2], a[3], s0, a[7], a[8]), (clean, s), chunk)
 
 

@@ -1,6 +1,6 @@
 """The solvers inside `jax.shard_map` (a user's data-parallel program), with shard_map's default type check
 of the varying mesh axes (check_vma): the solvers' while loops start from constants (an iteration count,
-empty masks) that the sharded data then update (`qpjax.numerics.loop_carry`), and their derivative rules
+empty masks) that the sharded data then update (`qpjax.numerics.match_varying`), and their derivative rules
 return float0 tangents for the integer and boolean outputs (`qpjax.numerics.zero_tangent`)."""
 
 import jax

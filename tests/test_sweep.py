@@ -194,6 +194,23 @@ def test_sharded_4_devices_equals_1(full_run, sharded_run):
         np.testing.assert_array_equal(a[k], b[k], err_msg=f"{c}: {k}")
 
 
+def test_episode_programs_trace_under_shard_map_type_check(tmp_path):
+  """The sweep's episode programs run under `jax.shard_map` with its default type check of the varying mesh
+  axes (check_vma): every loop carry and switch branch that starts as a constant (a zero command, a cleared
+  saturation flag, a line search's bracket, the one-controller padding branch) is typed as the sharded data
+  (`qpjax.numerics.match_varying`). Traced on the dynamic plant with obstacles and every kind of model
+  (limits, servo, rows); tracing is enough (the check is on types), so nothing is compiled."""
+  argv = ["--plant", "dynamic", "--obstacles", "--controllers", "inverse_jacobian,qp@torque+lag,qp@fovr+dist",
+          "--episodes", "2", "--chunk", "2", "--steps", "2", "--out", str(tmp_path), "--cache-dir", ""]
+  args = sweep.parse_args(argv)
+  st = sweep.setup(args)
+  progs = sweep.Programs(args, st, st.names)
+  eps = jax.eval_shape(progs.sampler, progs.key, progs.indices(0))[0]
+  for name, program in progs.programs.items():
+    metrics, _ = jax.eval_shape(program, progs.index(0), eps)
+    assert metrics.success.shape == (progs.B,), name
+
+
 def _free_port() -> int:
   with socket.socket() as s:
     s.bind(("localhost", 0))
@@ -397,6 +414,7 @@ BAD_INPUT = [  # (argv, (words the one-line error must contain))
     (["--set", "n_candidates=2.5"], ("n_candidates", "an integer")),
     (["--controllers", "nope"], ("--controllers nope", "'nope'", "inverse_jacobian")),
     (["--controllers", "wln@lag"], ("--controllers wln@lag", "QP controller")),
+    (["--controllers", "qp@lag"], ("--controllers qp@lag", "'lag'", "--plant dynamic")),
     (["--controllers", "qp@torque+torque80"], ("--controllers qp@torque+torque80", "at most one")),
     (["--controllers", ","], ("--controllers", "no controller")),
     (["--config", "/nonexistent/c.json"], ("--config /nonexistent/c.json", "cannot read")),
