@@ -386,7 +386,6 @@ def summarize(job: Job, m: dict, tr: dict | None, robot, i: int) -> tuple[dict, 
   mi = {k: v[i] for k, v in m.items()}
   fail = _int_or_none(mi["fail_step"], T)
   upto = T if fail is None else fail + 1
-  v_max = np.asarray(robot.limits.v_max)
   out = dict(
       success=bool(mi["success"]), fail_step=fail,
       max_norm_q=np.asarray(mi["max_qn"]).round(4).tolist(), min_norm_q=np.asarray(mi["min_qn"]).round(4).tolist(),

@@ -557,7 +557,7 @@ def setup(args: SweepConfig) -> Setup:
   if args.cache_dir:
     jax.config.update("jax_compilation_cache_dir", args.cache_dir)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-  from envs import dynamics, ibvs, plants, robots, sampling
+  from envs import ibvs, plants, robots, sampling
 
   names = [c for c in args.controllers.split(",") if c]
   check_controllers(names)

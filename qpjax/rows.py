@@ -595,7 +595,6 @@ def _final(A, b, lo, hi, w, G, g, damping, o: _Out):
   dt = A.dtype
   A, b, lo, hi, w, _, _ = _sanitize(A, b, lo, hi, w, lo)
   G, g, _ = _sanitize_rows(G, g)
-  eps = jnp.asarray(EPS[jnp.dtype(dt).name], dt)
   mu = jnp.asarray(DERIV_EPS[jnp.dtype(dt).name], dt)
   sc = _scale(A, b, lo, hi, w, G, g, damping)
   p = sc.p

@@ -12,7 +12,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import envs
 from envs import ibvs, runner
 from qpjax import JointLimits, QpjaxError
 

@@ -177,7 +177,7 @@ def test_float32_accuracy(problems):
   assert np.all(np.isfinite(x)) and np.all((x >= d32[2]) & (x <= d32[3]))
   gap = (objective(d32[0], d32[1], x) - f_ref) / np.maximum(0.5 * np.sum(d32[1] ** 2, -1), 1e-300)
   per_family = {k: float(gap[fam[sl] == i].max()) for i, k in enumerate(FAMILIES)}
-  print(f"\nfloat32 objective gap / f(0), max per family: "
+  print("\nfloat32 objective gap / f(0), max per family: "
         + ", ".join(f"{k} {v:.1e}" for k, v in per_family.items()))
   assert np.all(gap < 1e-4), per_family
   for k in ("gaussian", "wide", "narrow", "equality", "lever"):
