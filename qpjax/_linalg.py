@@ -9,6 +9,10 @@ reductions on the minor axis (written on [B, 7] arrays under vmap instead, XLA's
 runs gathers and minor-axis reductions: measured ~7e4 problems/s at B = 16k). One problem
 (bs = ()) runs the same code on (k,) vectors, a handful of fused kernels per step.
 
+The exception is `spd_solve`, the solve of the differentiated closed form (run once per
+derivative, not once per iteration): there the size of the program counts, not the batch
+throughput, and it calls `jax.lax.linalg` (a library factorisation and two triangular solves).
+
 `barrier` materialises values. Without it XLA's fusion recomputes a shared chain once per
 consumer (up to 9x duplication measured), and LLVM may rewrite a fused forward + backward
 substitution in a way that loses backward stability (measured: residual 2e-7 instead of
@@ -150,23 +154,51 @@ def chol_solve(factor, r, barriers=True):
   return jnp.stack(y)
 
 
+def _leading(v, k):
+  """The k matrix/vector axes of a batch-trailing array moved last (jax.lax.linalg's layout)."""
+  return jnp.moveaxis(v, tuple(range(k)), tuple(range(-k, 0)))
+
+
+def _lapack_factor(G):
+  """Lower Cholesky factor of G (k, k, *bs) by `jax.lax.linalg.cholesky` (LAPACK potrf on the CPU,
+  cuSOLVER on a GPU), in the batch-leading layout (*bs, k, k)."""
+  return jax.lax.linalg.cholesky(_leading(G, 2), symmetrize_input=False)
+
+
+def _lapack_solve(L, r):
+  """Solve L L^T y = r for a factor of `_lapack_factor` and r (k, *bs): two triangular solves."""
+  rl = _leading(r, 1)[..., None]
+  z = jax.lax.linalg.triangular_solve(L, rl, left_side=True, lower=True)
+  y = jax.lax.linalg.triangular_solve(L, z, left_side=True, lower=True, transpose_a=True)
+  return jnp.moveaxis(y[..., 0], -1, 0)
+
+
 @jax.custom_jvp
 def spd_solve(G, r):
-  r"""Solve :math:`G y = r` for small SPD G (k, k, *bs), r (k, *bs) by one unrolled Cholesky
-  factorisation, differentiated as a linear solve: :math:`\dot y = G^{-1}(\dot r - \dot G y)`
-  with the same factor (the derivative through the factorisation's own operations gives the
-  same numbers from a larger program: measured for `solve_box_lsq`'s jvp, 6,022 -> 5,222
-  StableHLO lines and 5.8 -> 3.9 s of compile, docs/compile_times.md)."""
-  return chol_solve(chol_factor(G, False), r, False)
+  r"""Solve :math:`G y = r` for SPD G (k, k, *bs), r (k, *bs), differentiated as a linear solve:
+  :math:`\dot y = G^{-1}(\dot r - \dot G y)` with the same factor (the derivative through the
+  factorisation's own operations gives the same numbers from a larger program: measured for
+  `solve_box_lsq`'s jvp, 6,022 -> 5,222 StableHLO lines and 5.8 -> 3.9 s of compile,
+  docs/compile_times.md).
+
+  This is the differentiated code's solve (`qpjax.solver._final`), so it is written for the size of
+  the program, not for the batch: one library factorisation and two triangular solves
+  (`jax.lax.linalg`), where the unrolled `chol_factor` / `chol_solve` of the iteration would be a
+  few hundred operations each, copied once per derivative (measured for the gradient of one
+  problem's solve: 22,055 -> 11,310 lines of optimised HLO, 4.6 -> 2.7 s of compile;
+  docs/compile_times.md). G must be numerically positive definite (the solver's matrices carry a
+  proximal term of at least sqrt(machine eps) relative to their unit diagonal); the factor of an
+  indefinite G is NaN, unlike `chol_factor`'s floored pivots."""
+  return _lapack_solve(_lapack_factor(G), r)
 
 
 @spd_solve.defjvp
 def _spd_solve_jvp(primals, tangents):
   G, r = primals
   dG, dr = tangents
-  factor = chol_factor(G, False)
-  y = chol_solve(factor, r, False)
-  return y, chol_solve(factor, dr - symv(dG, y), False)
+  L = _lapack_factor(G)
+  y = _lapack_solve(L, r)
+  return y, _lapack_solve(L, dr - symv(dG, y))
 
 
 def masked_spd_solve(H, mu, fixed, rhs, xb, barriers=True):
