@@ -254,7 +254,8 @@ def dynamic_period(model: mjx.Model, data: multibody.StepData, qd_cmd: jax.Array
       sat = sat | torque_saturated(d.qfrc_actuator, tl)
     return (d, jnp.maximum(top, d.qpos), jnp.minimum(bottom, d.qpos), sat), None
 
-  c0 = match_varying((data._replace(ctrl=u), data.qpos, data.qpos, jnp.zeros(data.qpos.shape, bool)), data, u, model.opt.timestep)
+  c0 = (data._replace(ctrl=u), data.qpos, data.qpos, jnp.zeros(data.qpos.shape, bool))
+  c0 = match_varying(c0, data, u, model.opt.timestep)  # the cleared flag typed as the data (under jax.shard_map)
   (data, top, bottom, sat), _ = jax.lax.scan(body, c0, None, length=n_substeps)
   return data, top, bottom, sat
 

@@ -112,7 +112,7 @@ def first_max(scores, valid):
   return rows(k, scores) == idx[None]
 
 
-def chol_factor(G, barriers=True):
+def chol_factor(G):
   r"""Cholesky factorisation :math:`G = L L^T` of small SPD matrices G (k, k, *bs).
 
   Returns the columns of L, ``cols[j]`` of shape (k - j, *bs) holding
@@ -130,10 +130,10 @@ def chol_factor(G, barriers=True):
     cols.append(c * d[None])
     inv.append(d)
   inv = jnp.stack(inv)
-  return barrier((cols, inv), barriers)
+  return barrier((cols, inv))
 
 
-def chol_solve(factor, r, barriers=True):
+def chol_solve(factor, r):
   """Solve :math:`L L^T y = r` (r of shape (k, *bs)) with a factor from `chol_factor`:
   forward substitution by columns, then back substitution by rows."""
   cols, inv = factor
@@ -144,7 +144,7 @@ def chol_solve(factor, r, barriers=True):
     zi = rest[0] * inv[i]
     z.append(zi)
     rest = rest[1:] - cols[i][1:] * zi[None]
-  z = barrier(jnp.stack(z), barriers)
+  z = barrier(jnp.stack(z))
   y = [None] * k
   for i in reversed(range(k)):
     t = z[i]
@@ -185,7 +185,7 @@ def spd_solve(G, r):
   the program, not for the batch: one library factorisation and two triangular solves
   (`jax.lax.linalg`), where the unrolled `chol_factor` / `chol_solve` of the iteration would be a
   few hundred operations each, copied once per derivative (measured for the gradient of one
-  problem's solve: 22,055 -> 11,310 lines of optimised HLO, 4.6 -> 2.7 s of compile;
+  problem's solve: 22,055 -> 11,341 lines of optimised HLO, 4.5 -> 2.6 s of compile;
   docs/compile_times.md). G must be numerically positive definite (the solver's matrices carry a
   proximal term of at least sqrt(machine eps) relative to their unit diagonal); the factor of an
   indefinite G is NaN, unlike `chol_factor`'s floored pivots."""
@@ -207,13 +207,15 @@ def masked_spd_solve(H, mu, fixed, rhs, xb, barriers=True):
   .. math::
      (H + \mathrm{diag}\,\mu)_{FF}\, x_F = \mathrm{rhs}_F - H_{FB}\, x_B, \qquad x_B = xb_B,
 
-  with F the free (not `fixed`) indices: one unrolled Cholesky factorisation of the masked
-  matrix, whose fixed rows and columns are those of the identity.
+  with F the free (not `fixed`) indices: one Cholesky factorisation of the masked matrix, whose
+  fixed rows and columns are those of the identity (unrolled, `chol_factor`; `spd_solve` on the
+  differentiated path).
 
   Args:
     H: (k, k, *bs) symmetric. mu: (k, *bs) diagonal terms added on the free part.
     fixed: (k, *bs) bool. rhs: (k, *bs), read on F. xb: (k, *bs), read on B.
-    barriers: materialise the factor (off for reverse-mode differentiated code).
+    barriers: the iteration's path, unrolled with materialised factors; off: the differentiated
+      path (`spd_solve`: the barrier has no transpose).
   """
   k = H.shape[0]
   eye = rows(k, H) == jnp.arange(k).reshape((1, k) + (1,) * (H.ndim - 2))
@@ -224,4 +226,4 @@ def masked_spd_solve(H, mu, fixed, rhs, xb, barriers=True):
   r = jnp.where(fixed, xb, rhs - symv(H, xb0))
   if not barriers:  # the differentiated path
     return spd_solve(M, r)
-  return chol_solve(chol_factor(M, barriers), r, barriers)
+  return chol_solve(chol_factor(M), r)
