@@ -227,3 +227,37 @@ def masked_spd_solve(H, mu, fixed, rhs, xb, barriers=True):
   if not barriers:  # the differentiated path
     return spd_solve(M, r)
   return chol_solve(chol_factor(M), r)
+
+
+def row_basis(A, free, rtol):
+  r"""Orthonormal basis of the row space of A restricted to the `free` columns.
+
+  Classical Gram-Schmidt with one reorthogonalisation (CGS2: orthogonal to rounding for any
+  conditioning) on the rows :math:`a_i` of A (k, l, *bs) with the columns that are not `free`
+  (l, *bs) zeroed. A row whose remainder after orthogonalisation is at most ``rtol`` times the
+  largest row norm is dropped (numerically in the span of the others): its basis vector is 0.
+  Returns Q (k, l, *bs) whose nonzero rows are orthonormal and span the rows kept; the
+  projector onto the null space of :math:`A_F` (within the free columns) is
+  :math:`v \mapsto v - Q^T Q v` (`null_part`).
+  """
+  k = A.shape[0]
+  rows_ = [jnp.where(free, A[i], 0.0) for i in range(k)]
+  scale = vmax(jnp.stack([dot(a, a) for a in rows_]))
+  q = []
+  for a in rows_:
+    v = a
+    for _ in range(2):
+      if q:  # materialised per pass (batch): each pass uses v twice per basis vector
+        v = barrier(v - rmatvec(jnp.stack(q), matvec(jnp.stack(q), v)), A.ndim > 2)
+    n2 = dot(v, v)
+    keep = n2 > (rtol * rtol) * scale
+    # each basis vector materialised (batch): its successors use it twice, and fused chains
+    # would recompute it per use, compounding down the rows (measured 70x the cost)
+    q.append(barrier(jnp.where(keep[None], v * jax.lax.rsqrt(jnp.where(keep, n2, 1.0))[None], 0.0),
+                     A.ndim > 2))
+  return jnp.stack(q)
+
+
+def null_part(Q, v):
+  """The component of v (l, *bs) orthogonal to the rows of Q (k, l, *bs) (`row_basis`)."""
+  return v - rmatvec(Q, matvec(Q, v))

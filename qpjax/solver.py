@@ -42,7 +42,10 @@ centre of the iteration is :math:`\bar z = z_c`, the Euclidean least-norm least-
 point (a Tikhonov solution with the tiny weight eps relative to the mean squared column
 norm, box ignored); the answer is the minimiser nearest to it in the scaled metric, so it
 is the pseudo-inverse solution :math:`A^+ b` when no bound is active (free motion of a
-redundant robot), as with the classical damped least squares.
+redundant robot), as with the classical damped least squares. The output sets the answer's
+component along :math:`\mathrm{null}(\hat A_F)` to the final centre's by an orthogonal
+projection (`_null_projected`), which exact arithmetic would not need: there the face solve's
+rounding is amplified by 1 / eps.
 
 **Method.** A dual active-set Newton method on the MCP (Goldfarb & Idnani 1983,
 specialised to a box), preceded by `PDAS_ITERS` primal-dual active-set steps (semismooth
@@ -107,6 +110,7 @@ DEFAULT_ITERS = 150
 PDAS_ITERS = 2
 TOL_FACTOR = 16
 TOL_GAP = {"float64": 1e-11, "float32": 1e-6}
+NULL_RTOL = {"float64": 1e-10, "float32": 1e-5}  # `_null_projected`: a row of A_F kept as independent
 _CHUNK = 256  # problems per chunk of a vmapped batch on the CPU
 
 
@@ -439,11 +443,36 @@ class _Out(NamedTuple):
   bad: jax.Array  # () bool, non-finite input: x is the fallback, the box point nearest x0
 
 
+def _null_projected(p: _Problem, s: _State):
+  r"""The final iterate with its component along :math:`\mathrm{null}(\hat A_F)` set to the
+  centre's (F the free variables; no damping).
+
+  In exact arithmetic the last face solve leaves that component at the centre's: along
+  null(A_F) only the proximal term has curvature. In floating point the solve amplifies the
+  rounding of the gradient there by 1 / eps (measured: the answer moved by up to 6.8e-5 for
+  a relative 1e-13 change of b on random 4 x 7 problems; docs/bench_solver.md), so it is set
+  again, by an orthogonal projection (`qpjax._linalg.row_basis`): a change along null(A_F),
+  which leaves A z, and so the objective, unchanged. A row of A_F dropped as dependent (at
+  `NULL_RTOL` of the largest) would let the projection move A z by that row's remainder; the
+  projected point is therefore kept only where its residual is not larger (to rounding)."""
+  w = jnp.where
+  bar = lambda tree: la.barrier(tree, s.z.ndim > 1)
+  free = ~(s.wl | s.wu)
+  Q = bar(la.row_basis(p.A, free, NULL_RTOL[jnp.dtype(p.A.dtype).name]))
+  z = bar(s.z - w(free, la.null_part(Q, w(free, s.z - s.zbar, 0.0)), 0.0))
+  r = _residual_z(p, z)
+  # the rounding of A z - b: eps (||A||_F ||z|| + ||b||) (unit columns: ||A||_F^2 <= n)
+  rnd = TOL_FACTOR * jnp.finfo(p.A.dtype).eps * (
+      jnp.sqrt(la.vsum(la.diag(p.H) - p.damp) * la.dot(z, z)) + jnp.sqrt(la.dot(p.b, p.b)))
+  keep = (p.delta == 0) & (jnp.sqrt(la.dot(r, r)) <= jnp.sqrt(la.dot(s.r, s.r)) + rnd)
+  return w(la.bcast(keep, z), z, s.z)
+
+
 def _output(p: _Problem, lo, hi, s: _State, x0, bad) -> _Out:
   """The answer x = z / D (bound values exact) and its diagnostics, from the final state;
   for a non-finite input the fallback, the box point nearest to x0."""
   w = jnp.where
-  x = w(s.wl, lo, w(s.wu, hi, jnp.clip(s.z / p.d, lo, hi)))
+  x = w(s.wl, lo, w(s.wu, hi, jnp.clip(_null_projected(p, s) / p.d, lo, hi)))
   x = _finite_or_zero(w(la.bcast(bad, x), jnp.clip(x0, lo, hi), x))
   z = p.d * x
   r = _residual_z(p, z)

@@ -204,16 +204,40 @@ def test_warm_start_from_the_solution(problems, solved, solve64):
   assert np.all(np.asarray(iw.converged))
 
 
+def test_rounding_level_change_of_b_barely_moves_the_answer(problems, solve64):
+  """A relative 1e-13 change of b moves the answer by rounding only, also where the minimiser
+  is not unique (more free variables than rows, bounds active): the answer's component along
+  null(A_F) is the centre's, not the last face solve's rounding amplified by 1 / eps (before
+  the output's projection: up to 6.8e-5 on these problems, docs/bench_solver.md). 2,000 random
+  4 x 7 problems, box +-0.3 (padded to the family problems' shape: the warm-start test's program)."""
+  rng = np.random.default_rng(13)
+  n = len(problems[0]) // 2
+  A = np.zeros((n, M_PAD, 7)); b = np.zeros((n, M_PAD))
+  A[:, :4] = rng.standard_normal((n, 4, 7)); b[:, :4] = rng.standard_normal((n, 4))
+  lo, hi = -0.3 * np.ones((n, 7)), 0.3 * np.ones((n, 7))
+  x0, i0 = _cold(solve64, A, b, lo, hi)
+  x1, i1 = _cold(solve64, A, b * (1 + 1e-13), lo, hi)
+  fixed = i0.at_lower | i0.at_upper
+  same = np.all(fixed == (i1.at_lower | i1.at_upper), -1)
+  null = same & (fixed.sum(-1) > 0) & (7 - fixed.sum(-1) > 4)  # bounds active, a face of minimisers
+  assert same.mean() > 0.99 and null.sum() >= 50, (same.mean(), null.sum())
+  d = np.abs(x1 - x0).max(-1)
+  print(f"\n|x(b (1 + 1e-13)) - x(b)|: max {d[same].max():.1e}; {null.sum()} problems with a face of "
+        f"minimisers: max {d[null].max():.1e}")
+  assert d[same].max() <= 1e-7, d[same].max()
+  assert np.all(np.abs(i1.objective - i0.objective) <= 1e-12 * (i0.objective + 0.5 * np.sum(b * b, -1)))
+
+
 def test_free_motion_is_the_pseudo_inverse():
   """No bound active: the least-norm least-squares point A^+ b (the proximal centre is the
-  Euclidean least-norm solution), for eps = 0 and the default. When the task is not
-  reachable and A is rank deficient, the proximal refinements move the point along
-  null(A) by rounding (eps_mach ||r|| / eps): there it is A^+ b to 1e-3, its objective
-  exact."""
+  Euclidean least-norm solution), for eps = 0 and the default, to the centre's Tikhonov bias
+  (weight `CENTRE_WEIGHT`, 1e-8): also when the task is not reachable and A is rank deficient,
+  where the output's projection keeps the component along null(A) at the centre's (without
+  it the face solve moved it by rounding, eps_mach ||r|| / eps: 1.1e-4 relative here)."""
   rng = np.random.default_rng(0)
   cases = ((rng.standard_normal((4, 7)), 1e-7),  # redundant, reachable
            (rng.standard_normal((7, 7)) * np.logspace(0, -3, 7), 1e-9),  # unique
-           (rng.standard_normal((5, 2)) @ rng.standard_normal((2, 7)), 1e-3))  # singular
+           (rng.standard_normal((5, 2)) @ rng.standard_normal((2, 7)), 1e-7))  # singular
   # every case padded with zero rows to 7 x 7 (the same problem: zero rows add nothing to ||A x - b||),
   # so one program serves them all
   pad = lambda A, b: (np.pad(A, ((0, 7 - len(A)), (0, 0))), np.pad(b, (0, 7 - len(b))))
