@@ -208,7 +208,7 @@ def test_rounding_level_change_of_b_barely_moves_the_answer(problems, solve64):
   """A relative 1e-13 change of b moves the answer by rounding only, also where the minimiser
   is not unique (more free variables than rows, bounds active): the answer's component along
   null(A_F) is the centre's, not the last face solve's rounding amplified by 1 / eps (before
-  the output's projection: up to 6.8e-5 on these problems, docs/bench_solver.md). 2,000 random
+  the output's projection: 2.2e-5 on these problems; docs/bench_solver.md). 2,000 random
   4 x 7 problems, box +-0.3 (padded to the family problems' shape: the warm-start test's program)."""
   rng = np.random.default_rng(13)
   n = len(problems[0]) // 2
