@@ -24,6 +24,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from qpjax.numerics import match_varying
+
 
 def barrier(tree, on=True):
   """`lax.optimization_barrier`: the values are computed once, here (off: identity, for
@@ -239,23 +241,27 @@ def row_basis(A, free, rtol):
   Returns Q (k, l, *bs) whose nonzero rows are orthonormal and span the rows kept; the
   projector onto the null space of :math:`A_F` (within the free columns) is
   :math:`v \mapsto v - Q^T Q v` (`null_part`).
+
+  A loop over the rows (`lax.fori_loop`), each step orthogonalising against all of Q (its rows
+  not yet set are 0): one copy of the step in the program whatever k. (Unrolled over the rows,
+  the solver's programs compiled markedly slower: tests/test_rows.py and tests/test_controller.py
+  took 55 -> 67 s, against 56 -> 63 s with the loop; docs/bench_solver.md.)
   """
   k = A.shape[0]
-  rows_ = [jnp.where(free, A[i], 0.0) for i in range(k)]
-  scale = vmax(jnp.stack([dot(a, a) for a in rows_]))
-  q = []
-  for a in rows_:
-    v = a
-    for _ in range(2):
-      if q:  # materialised per pass (batch): each pass uses v twice per basis vector
-        v = barrier(v - rmatvec(jnp.stack(q), matvec(jnp.stack(q), v)), A.ndim > 2)
+  Af = jnp.where(free[None], A, 0.0)
+  scale = vmax(jnp.stack([dot(Af[i], Af[i]) for i in range(k)]))
+  batch = A.ndim > 2
+
+  def step(i, Q):
+    v = jax.lax.dynamic_index_in_dim(Af, i, 0, keepdims=False)
+    for _ in range(2):  # materialised per pass (batch): each pass uses v twice per basis vector
+      v = barrier(v - rmatvec(Q, matvec(Q, v)), batch)
     n2 = dot(v, v)
     keep = n2 > (rtol * rtol) * scale
-    # each basis vector materialised (batch): its successors use it twice, and fused chains
-    # would recompute it per use, compounding down the rows (measured 70x the cost)
-    q.append(barrier(jnp.where(keep[None], v * jax.lax.rsqrt(jnp.where(keep, n2, 1.0))[None], 0.0),
-                     A.ndim > 2))
-  return jnp.stack(q)
+    q = jnp.where(keep[None], v * jax.lax.rsqrt(jnp.where(keep, n2, 1.0))[None], 0.0)
+    return jax.lax.dynamic_update_index_in_dim(Q, q, i, 0)
+
+  return jax.lax.fori_loop(0, k, step, match_varying(jnp.zeros_like(Af), Af))
 
 
 def null_part(Q, v):
