@@ -242,26 +242,33 @@ def row_basis(A, free, rtol):
   projector onto the null space of :math:`A_F` (within the free columns) is
   :math:`v \mapsto v - Q^T Q v` (`null_part`).
 
-  A loop over the rows (`lax.fori_loop`), each step orthogonalising against all of Q (its rows
-  not yet set are 0): one copy of the step in the program whatever k. (Unrolled over the rows,
-  the solver's programs compiled markedly slower: tests/test_rows.py and tests/test_controller.py
-  took 55 -> 67 s, against 56 -> 63 s with the loop; docs/bench_solver.md.)
+  Each step orthogonalises against all of Q (its rows not yet set are 0). For a batch the steps
+  are a loop over the rows (`lax.fori_loop`): one copy of the step in the program whatever k
+  (unrolled over the rows, the solver's batched programs compiled markedly slower); one problem
+  runs them unrolled, as a loop's iterations each cost a few kernel launches (measured: +20 to
+  +45 us on one problem's solve).
   """
   k = A.shape[0]
   Af = jnp.where(free[None], A, 0.0)
   scale = vmax(jnp.stack([dot(Af[i], Af[i]) for i in range(k)]))
   batch = A.ndim > 2
 
-  def step(i, Q):
-    v = jax.lax.dynamic_index_in_dim(Af, i, 0, keepdims=False)
+  def basis_vector(v, Q):
+    """The i-th basis vector from the row v and the basis so far Q (rows, some of them 0)."""
     for _ in range(2):  # materialised per pass (batch): each pass uses v twice per basis vector
       v = barrier(v - rmatvec(Q, matvec(Q, v)), batch)
     n2 = dot(v, v)
     keep = n2 > (rtol * rtol) * scale
-    q = jnp.where(keep[None], v * jax.lax.rsqrt(jnp.where(keep, n2, 1.0))[None], 0.0)
-    return jax.lax.dynamic_update_index_in_dim(Q, q, i, 0)
+    return jnp.where(keep[None], v * jax.lax.rsqrt(jnp.where(keep, n2, 1.0))[None], 0.0)
 
-  return jax.lax.fori_loop(0, k, step, match_varying(jnp.zeros_like(Af), Af))
+  if batch:  # rows not yet set are 0
+    step = lambda i, Q: jax.lax.dynamic_update_index_in_dim(
+        Q, basis_vector(jax.lax.dynamic_index_in_dim(Af, i, 0, keepdims=False), Q), i, 0)
+    return jax.lax.fori_loop(0, k, step, match_varying(jnp.zeros_like(Af), Af))
+  q = [basis_vector(Af[0], jnp.zeros_like(Af[:1]))]
+  for i in range(1, k):  # one problem: unrolled, against the rows set so far
+    q.append(basis_vector(Af[i], jnp.stack(q)))
+  return jnp.stack(q)
 
 
 def null_part(Q, v):
