@@ -254,8 +254,9 @@ def row_basis(A, free, rtol):
   batch = A.ndim > 2
 
   def basis_vector(v, Q):
-    """The i-th basis vector from the row v and the basis so far Q (rows, some of them 0)."""
-    for _ in range(2):  # materialised per pass (batch): each pass uses v twice per basis vector
+    """The next basis vector from the row v and the basis so far Q (rows, some of them 0; None:
+    none yet)."""
+    for _ in range(2 if Q is not None else 0):  # materialised per pass (batch): v is used twice
       v = barrier(v - rmatvec(Q, matvec(Q, v)), batch)
     n2 = dot(v, v)
     keep = n2 > (rtol * rtol) * scale
@@ -265,7 +266,7 @@ def row_basis(A, free, rtol):
     step = lambda i, Q: jax.lax.dynamic_update_index_in_dim(
         Q, basis_vector(jax.lax.dynamic_index_in_dim(Af, i, 0, keepdims=False), Q), i, 0)
     return jax.lax.fori_loop(0, k, step, match_varying(jnp.zeros_like(Af), Af))
-  q = [basis_vector(Af[0], jnp.zeros_like(Af[:1]))]
+  q = [basis_vector(Af[0], None)]
   for i in range(1, k):  # one problem: unrolled, against the rows set so far
     q.append(basis_vector(Af[i], jnp.stack(q)))
   return jnp.stack(q)
