@@ -272,6 +272,29 @@ def row_basis(A, free, rtol):
   return jnp.stack(q)
 
 
+def row_solve(A, Q, c):
+  r"""The point v of the span of Q's rows that solves the kept rows of :math:`A v = c`.
+
+  Q (k, l, *bs) is `row_basis` of A (k, l, *bs) (restricted to the same columns): in its
+  Gram-Schmidt order row i of A lies in the span of :math:`q_1 \dots q_i` (up to the dropped
+  remainders), so :math:`L = A Q^T` is lower triangular, :math:`L_{ii} = \|`\ remainder\ :math:`\|`
+  for a kept row and 0 for a dropped one. Returns :math:`v = Q^T y` with :math:`L y = c` by
+  forward substitution over the kept rows (:math:`y_i = 0` for a dropped row; unrolled, k is a
+  few rows). A backward-stable triangular solve: the kept rows of :math:`A v - c` are at the
+  rounding level of :math:`\|A\| \|v\|` whatever the conditioning of A (the normal equations'
+  :math:`A^T A` squares it). A dropped row i is met where c is consistent, to its remainder.
+  """
+  k = Q.shape[0]
+  y = []
+  for i in range(k):
+    kept = dot(Q[i], Q[i]) > 0
+    s = c[i]
+    for j in range(i):
+      s = s - dot(A[i], Q[j]) * y[j]
+    y.append(jnp.where(kept, s / jnp.where(kept, dot(A[i], Q[i]), 1.0), 0.0))
+  return rmatvec(Q, jnp.stack(y))
+
+
 def null_part(Q, v):
   """The component of v (l, *bs) orthogonal to the rows of Q (k, l, *bs) (`row_basis`)."""
   return v - rmatvec(Q, matvec(Q, v))

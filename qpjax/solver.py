@@ -44,8 +44,11 @@ norm, box ignored); the answer is the minimiser nearest to it in the scaled metr
 is the pseudo-inverse solution :math:`A^+ b` when no bound is active (free motion of a
 redundant robot), as with the classical damped least squares. The output sets the answer's
 component along :math:`\mathrm{null}(\hat A_F)` to the final centre's by an orthogonal
-projection (`_null_projected`), which exact arithmetic would not need: there the face solve's
-rounding is amplified by 1 / eps.
+projection, and its row-space component to the solution of the face's equations where they are
+consistent, by a triangular solve on an orthonormal basis of :math:`\hat A_F`'s rows
+(`_face_point`): exact arithmetic would not need either, but there the face solve's rounding is
+amplified by 1 / eps along the null space and the proximal refinement stalls along singular
+values below sqrt(eps).
 
 **Method.** A dual active-set Newton method on the MCP (Goldfarb & Idnani 1983,
 specialised to a box), preceded by `PDAS_ITERS` primal-dual active-set steps (semismooth
@@ -110,7 +113,8 @@ DEFAULT_ITERS = 150
 PDAS_ITERS = 2
 TOL_FACTOR = 16
 TOL_GAP = {"float64": 1e-11, "float32": 1e-6}
-NULL_RTOL = {"float64": 1e-10, "float32": 1e-5}  # `_null_projected`: a row of A_F kept as independent
+FACE_ROUNDS = 2  # `_face_point`: row-space corrections (measured: 1 round 99.40 %, 2 and 3 rounds 99.67 %)
+NULL_RTOL = {"float64": 1e-10, "float32": 1e-5}  # `_face_point`: a row of A_F kept as independent
 _CHUNK = 256  # problems per chunk of a vmapped batch on the CPU
 
 
@@ -443,36 +447,75 @@ class _Out(NamedTuple):
   bad: jax.Array  # () bool, non-finite input: x is the fallback, the box point nearest x0
 
 
-def _null_projected(p: _Problem, s: _State):
-  r"""The final iterate with its component along :math:`\mathrm{null}(\hat A_F)` set to the
-  centre's (F the free variables; no damping).
+def _face_point(p: _Problem, s: _State):
+  r"""The answer on the final face, in scaled variables: the final iterate with its component
+  along :math:`\mathrm{null}(\hat A_F)` set to the centre's, and its row-space component
+  solving the face's equations :math:`\hat A_F z_F = b - \hat A_B z_B` where they are consistent
+  (F the free variables; no damping).
 
-  In exact arithmetic the last face solve leaves that component at the centre's: along
-  null(A_F) only the proximal term has curvature. In floating point the solve amplifies the
-  rounding of the gradient there by 1 / eps (measured: the answer moved by up to 6.8e-5 for
-  a relative 1e-13 change of b on random 4 x 7 problems; docs/bench_solver.md), so it is set
-  again, by an orthogonal projection (`qpjax._linalg.row_basis`): a change along null(A_F),
-  which leaves A z, and so the objective, unchanged. A row of A_F dropped as dependent (at
-  `NULL_RTOL` of the largest) would let the projection move A z by that row's remainder; the
-  projected point is therefore kept only where its residual is not larger (to rounding)."""
+  Both are what the iteration converges to in exact arithmetic; in floating point:
+
+  * **Null space.** Along null(A_F) only the proximal term has curvature, and the face solve
+    amplifies the rounding of the gradient there by 1 / eps (measured: the answer moved by up
+    to 6.8e-5 for a relative 1e-13 change of b on random 4 x 7 problems; docs/bench_solver.md).
+    That component is set to the centre's by an orthogonal projection
+    (`qpjax._linalg.row_basis`), which leaves A z, and so the objective, unchanged.
+  * **Row space.** The proximal refinement converges along a singular direction s of
+    :math:`\hat A_F` at the rate :math:`\varepsilon / (s^2 + \varepsilon)`, so not at all where
+    :math:`s^2 \ll \varepsilon` (condition 1e8: s^2 = 1e-16 against eps = 1e-12), and the normal
+    equations' solve loses :math:`\mathrm{cond}^2` digits there. A consistent system (b = A x*
+    with x* in the box, f* = 0) then ended with a residual up to 2.4e-6 ||b||. The correction
+    :math:`\Delta = Q^T y`, :math:`(\hat A_F Q^T) y = -r` on the rows kept
+    (`qpjax._linalg.row_solve`, a triangular solve on the Gram-Schmidt basis), is backward
+    stable. The step along it is cut at the box; then, for `FACE_ROUNDS` - 1 more rounds, the
+    variable that cut it is fixed at its bound and the correction is solved again on the
+    smaller face.
+
+  A row of A_F dropped as dependent (at `NULL_RTOL` of the largest) lets the projection move
+  A z by that row's remainder, and an inconsistent face (more rows than free variables, the
+  least-squares residual not 0) gets no least-squares point from the triangular solve. So the
+  projected point is kept only where its residual is not larger than the iterate's (to
+  rounding), and a corrected point only where its residual is smaller than the best so far:
+  the objective never increases (measured on this benchmark's mixed set: 97.67 % -> 99.67 %
+  of the problems within 1e-9 of the exact optimum's objective; docs/bench_solver.md)."""
   w = jnp.where
   bar = lambda tree: la.barrier(tree, s.z.ndim > 1)
   free = ~(s.wl | s.wu)
   Q = bar(la.row_basis(p.A, free, NULL_RTOL[jnp.dtype(p.A.dtype).name]))
-  z = bar(s.z - w(free, la.null_part(Q, w(free, s.z - s.zbar, 0.0)), 0.0))
-  r = _residual_z(p, z)
+  z1 = bar(jnp.clip(s.z - w(free, la.null_part(Q, w(free, s.z - s.zbar, 0.0)), 0.0), p.lo, p.hi))
+  r1 = _residual_z(p, z1)
   # the rounding of A z - b: eps (||A||_F ||z|| + ||b||) (unit columns: ||A||_F^2 <= n)
+  fro = jnp.sqrt(la.vsum(la.diag(p.H) - p.damp))
   rnd = TOL_FACTOR * jnp.finfo(p.A.dtype).eps * (
-      jnp.sqrt(la.vsum(la.diag(p.H) - p.damp) * la.dot(z, z)) + jnp.sqrt(la.dot(p.b, p.b)))
-  keep = (p.delta == 0) & (jnp.sqrt(la.dot(r, r)) <= jnp.sqrt(la.dot(s.r, s.r)) + rnd)
-  return w(la.bcast(keep, z), z, s.z)
+      fro * jnp.sqrt(la.dot(z1, z1)) + jnp.sqrt(la.dot(p.b, p.b)))
+  nrm = lambda r: jnp.sqrt(la.dot(r, r))
+  use = (p.delta == 0) & (nrm(r1) <= nrm(s.r) + rnd)
+  z = w(la.bcast(use, z1), z1, s.z)
+  rn = w(use, nrm(r1), nrm(s.r))
+  z2, r2, fr, Q2 = z, w(la.bcast(use, r1), r1, s.r), free, Q
+  for k in range(FACE_ROUNDS):
+    if k:  # the face less the variable that cut the last step, at its bound
+      Q2 = bar(la.row_basis(p.A, fr, NULL_RTOL[jnp.dtype(p.A.dtype).name]))
+    dz = bar(w(fr, la.row_solve(p.A, Q2, -r2), 0.0))
+    # the longest step t <= 1 along dz that stays in the box
+    room = w(dz > 0, p.hi - z2, w(dz < 0, p.lo - z2, jnp.inf))
+    ratio = w(dz != 0, room / w(dz != 0, dz, 1.0), jnp.inf)
+    t = jnp.clip(la.vmin(ratio), 0.0, 1.0)
+    blk = la.first_max(-ratio, fr & (dz != 0)) & la.bcast(t < 1, dz)
+    z2 = bar(jnp.clip(z2 + la.bcast(t, dz) * dz, p.lo, p.hi))
+    r2 = _residual_z(p, z2)
+    fr = fr & ~blk
+    better = (p.delta == 0) & (nrm(r2) < rn)
+    z = w(la.bcast(better, z2), z2, z)
+    rn = w(better, nrm(r2), rn)
+  return z
 
 
 def _output(p: _Problem, lo, hi, s: _State, x0, bad) -> _Out:
   """The answer x = z / D (bound values exact) and its diagnostics, from the final state;
   for a non-finite input the fallback, the box point nearest to x0."""
   w = jnp.where
-  x = w(s.wl, lo, w(s.wu, hi, jnp.clip(_null_projected(p, s) / p.d, lo, hi)))
+  x = w(s.wl, lo, w(s.wu, hi, jnp.clip(_face_point(p, s) / p.d, lo, hi)))
   x = _finite_or_zero(w(la.bcast(bad, x), jnp.clip(x0, lo, hi), x))
   z = p.d * x
   r = _residual_z(p, z)
