@@ -285,13 +285,16 @@ def row_solve(A, Q, c):
   :math:`A^T A` squares it). A dropped row i is met where c is consistent, to its remainder.
   """
   k = Q.shape[0]
+  batch = A.ndim > 2
+  L = barrier([[dot(A[i], Q[j]) for j in range(i + 1)] for i in range(k)], batch)
   y = []
   for i in range(k):
     kept = dot(Q[i], Q[i]) > 0
     s = c[i]
     for j in range(i):
-      s = s - dot(A[i], Q[j]) * y[j]
-    y.append(jnp.where(kept, s / jnp.where(kept, dot(A[i], Q[i]), 1.0), 0.0))
+      s = s - L[i][j] * y[j]
+    # materialised (batch): each y_i feeds every later row, which fusion would recompute
+    y.append(barrier(jnp.where(kept, s / jnp.where(kept, L[i][i], 1.0), 0.0), batch))
   return rmatvec(Q, jnp.stack(y))
 
 

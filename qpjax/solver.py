@@ -479,36 +479,39 @@ def _face_point(p: _Problem, s: _State):
   the objective never increases (measured on this benchmark's mixed set: 97.67 % -> 99.67 %
   of the problems within 1e-9 of the exact optimum's objective; docs/bench_solver.md)."""
   w = jnp.where
-  bar = lambda tree: la.barrier(tree, s.z.ndim > 1)
-  free = ~(s.wl | s.wu)
-  Q = bar(la.row_basis(p.A, free, NULL_RTOL[jnp.dtype(p.A.dtype).name]))
-  z1 = bar(jnp.clip(s.z - w(free, la.null_part(Q, w(free, s.z - s.zbar, 0.0)), 0.0), p.lo, p.hi))
-  r1 = _residual_z(p, z1)
+  batch = s.z.ndim > 1
+  bar = lambda tree: la.barrier(tree, batch)
+  rtol = NULL_RTOL[jnp.dtype(p.A.dtype).name]
+  nrm = lambda r: jnp.sqrt(la.dot(r, r))
   # the rounding of A z - b: eps (||A||_F ||z|| + ||b||) (unit columns: ||A||_F^2 <= n)
   fro = jnp.sqrt(la.vsum(la.diag(p.H) - p.damp))
-  rnd = TOL_FACTOR * jnp.finfo(p.A.dtype).eps * (
-      fro * jnp.sqrt(la.dot(z1, z1)) + jnp.sqrt(la.dot(p.b, p.b)))
-  nrm = lambda r: jnp.sqrt(la.dot(r, r))
-  use = (p.delta == 0) & (nrm(r1) <= nrm(s.r) + rnd)
-  z = w(la.bcast(use, z1), z1, s.z)
-  rn = w(use, nrm(r1), nrm(s.r))
-  z2, r2, fr, Q2 = z, w(la.bcast(use, r1), r1, s.r), free, Q
-  for k in range(FACE_ROUNDS):
-    if k:  # the face less the variable that cut the last step, at its bound
-      Q2 = bar(la.row_basis(p.A, fr, NULL_RTOL[jnp.dtype(p.A.dtype).name]))
-    dz = bar(w(fr, la.row_solve(p.A, Q2, -r2), 0.0))
-    # the longest step t <= 1 along dz that stays in the box
-    room = w(dz > 0, p.hi - z2, w(dz < 0, p.lo - z2, jnp.inf))
+  rnd = lambda z: TOL_FACTOR * jnp.finfo(p.A.dtype).eps * (fro * nrm(z) + nrm(p.b))
+  posed = p.delta == 0
+
+  def round_(k, c):
+    """Round k on the face `fr` from the point zc (residual rc); z is the best point so far (its
+    residual norm rn)."""
+    z, rn, zc, rc, fr = c
+    Q = bar(la.row_basis(p.A, fr, rtol))
+    zp = bar(jnp.clip(zc - w(fr, la.null_part(Q, w(fr, zc - s.zbar, 0.0)), 0.0), p.lo, p.hi))
+    rp = _residual_z(p, zp)
+    proj = (k == 0) & posed & (nrm(rp) <= rn + rnd(zp))  # round 0: the null-space projection
+    zc, rc = w(la.bcast(proj, zp), zp, zc), w(la.bcast(proj, rc), rp, rc)
+    z, rn = w(la.bcast(proj, zp), zp, z), w(proj, nrm(rp), rn)
+    dz = bar(w(fr, la.row_solve(p.A, Q, -rc), 0.0))
+    # the longest step t <= 1 along dz that stays in the box, and the variable that cuts it
+    room = w(dz > 0, p.hi - zc, w(dz < 0, p.lo - zc, jnp.inf))
     ratio = w(dz != 0, room / w(dz != 0, dz, 1.0), jnp.inf)
     t = jnp.clip(la.vmin(ratio), 0.0, 1.0)
-    blk = la.first_max(-ratio, fr & (dz != 0)) & la.bcast(t < 1, dz)
-    z2 = bar(jnp.clip(z2 + la.bcast(t, dz) * dz, p.lo, p.hi))
-    r2 = _residual_z(p, z2)
-    fr = fr & ~blk
-    better = (p.delta == 0) & (nrm(r2) < rn)
-    z = w(la.bcast(better, z2), z2, z)
-    rn = w(better, nrm(r2), rn)
-  return z
+    cut = la.first_max(-ratio, fr & (dz != 0)) & la.bcast(t < 1, dz)
+    zc = bar(jnp.clip(zc + la.bcast(t, dz) * dz, p.lo, p.hi))
+    rc = _residual_z(p, zc)
+    better = posed & (nrm(rc) < rn)
+    z, rn = w(la.bcast(better, zc), zc, z), w(better, nrm(rc), rn)
+    return bar((z, rn, zc, rc, fr & ~cut))
+
+  c = (s.z, nrm(s.r), s.z, s.r, ~(s.wl | s.wu))
+  return jax.lax.fori_loop(0, FACE_ROUNDS, round_, match_varying(c, p, s))[0]  # one copy of the round
 
 
 def _output(p: _Problem, lo, hi, s: _State, x0, bad) -> _Out:

@@ -15,6 +15,8 @@ OLD_FAMILIES = ("gaussian", "rank", "illcond", "wide", "narrow", "equality")
 # lever: tiny lever arms: columns times s_j (1e-4 .. 1e4), boxes unchanged, b = A x_t + noise
 #   with x_t a few box widths out, so that the small columns are needed near the optimum.
 FAMILIES = OLD_FAMILIES + ("colscale", "lever")
+# consistent (not in FAMILIES: its own test): ill-conditioned (as illcond, condition up to 1e8) with
+#   b = A x* for x* inside the box, so f* = 0 and f(x) must reach the rounding level of A x.
 
 
 def _column_scales(rng, n):
@@ -33,7 +35,7 @@ def make_problems(rng, count, family, n=N, m_pad=M_PAD):
     if family == "rank":
       r = int(rng.integers(0, m + 1))
       Ai = rng.standard_normal((m, r)) @ rng.standard_normal((r, n)) if r else np.zeros((m, n))
-    elif family == "illcond":
+    elif family in ("illcond", "consistent"):
       U, _, Vt = np.linalg.svd(rng.standard_normal((m, n)), full_matrices=False)
       Ai = (U * np.logspace(0, -rng.uniform(0, 8), m)) @ Vt
     Ai *= 10.0 ** rng.uniform(-2, 2)  # badly scaled
@@ -55,6 +57,8 @@ def make_problems(rng, count, family, n=N, m_pad=M_PAD):
       x_t = centre + width * rng.uniform(-3, 3, n)
       bi = Ai @ x_t
       bi = bi + rng.standard_normal(m) * np.abs(bi).mean() * rng.uniform(0, 0.3)
+    elif family == "consistent":
+      bi = Ai @ (centre + width * rng.uniform(-0.9, 0.9, n))
     A[i, :m] = Ai; b[i, :m] = bi; lo[i] = lo_i; hi[i] = hi_i
   return A, b, lo, hi
 

@@ -228,6 +228,26 @@ def test_rounding_level_change_of_b_barely_moves_the_answer(problems, solve64):
   assert np.all(np.abs(i1.objective - i0.objective) <= 1e-12 * (i0.objective + 0.5 * np.sum(b * b, -1)))
 
 
+def test_consistent_ill_conditioned_tasks_reach_the_rounding_level(problems, solve64):
+  """b = A x* with x* inside the box (f* = 0), A ill-conditioned (condition up to 1e8): the answer's
+  residual is driven to the rounding level of A x by the output's row-space correction on the
+  final face (`solver._face_point`), which the proximal refinement alone does not reach where
+  the singular values are below sqrt(eps) (before it: 61 % of these problems within 1e-9, largest
+  f / f(0) 2.1e-11). Not all reach it: where the iteration's face has a bound active that x* does
+  not need and the correction is cut at the box (measured: 96.95 % of these, 96.7 % of 2,000
+  others; docs/bench_solver.md). 2,000 problems: the warm-start test's program."""
+  n = len(problems[0]) // 2
+  A, b, lo, hi = make_problems(np.random.default_rng(14), n, "consistent")
+  x, info = _cold(solve64, A, b, lo, hi)
+  rel = objective(A, b, x) / (0.5 * np.sum(b * b, -1))  # f / f(0), with f* = 0
+  ok = rel <= 1e-21  # objective_error <= 1e-9 where f* = 0
+  print(f"\nconsistent, condition up to 1e8: {ok.mean():.2%} within 1e-9 (f <= 1e-21 f(0)); "
+        f"largest f / f(0) {rel.max():.1e}")
+  assert ok.mean() >= 0.95, ok.mean()
+  assert rel.max() <= 1e-11, rel.max()
+  assert np.all(info.converged) and np.all((x >= lo) & (x <= hi))
+
+
 def test_free_motion_is_the_pseudo_inverse():
   """No bound active: the least-norm least-squares point A^+ b (the proximal centre is the
   Euclidean least-norm solution), for eps = 0 and the default, to the centre's Tikhonov bias
