@@ -547,7 +547,9 @@ def _to_leading(v):
 # problems not yet converged, gathered STAGES[k][1] times fewer at a time, up to STAGES[k][0]
 # iterations (in rounds: a stage whose problems do not fit in one gathered batch takes the
 # next ones until none is left). The cost follows the mean iteration count instead of the
-# slowest problem's, and each stage is one copy of the iteration in the program.
+# slowest problem's. On a GPU each stage is one copy of the iteration in the program; on the
+# CPU, which runs `_CHUNK` problems at a time anyway, the stages after the first are one loop
+# of rounds of `_CHUNK` problems (`_straggler_rounds`): one copy for all of them.
 STAGES = ((4, 1), (8, 2), (16, 8), (48, 32), (None, 256))
 _MIN_STAGED = 2048  # smaller batches run in one stage
 
@@ -581,6 +583,8 @@ def _staged(args, iters: int, chunk, warm: bool):
     return (A, b, lo, hi, w, eps, damping, x0, bad), tol, _run(p, tol, s0, first)
 
   clean, tol, s = _chunked(stage1, tuple(args), chunk)
+  if chunk is not None and len(stages) > 1:
+    return _output_all(clean, _straggler_rounds(clean, tol, s, stages, iters, chunk), chunk)
   for cap_it, frac in stages[1:]:
     k = min(iters, cap_it or iters)
     cap = -(-size // frac)
@@ -596,7 +600,41 @@ def _staged(args, iters: int, chunk, warm: bool):
       return jax.tree.map(lambda v, u: v.at[idx].set(u, mode="drop"), s, s_sub)
 
     s = jax.lax.while_loop(lambda s, todo=todo: jnp.any(todo(s)), round_, match_varying(s, clean, tol))
-  return _chunked(lambda a, s0: _output(prob(a), a[2], a[3], s0, a[7], a[8]), (clean, s), chunk)
+  return _output_all(clean, s, chunk)
+
+
+def _output_all(clean, s, chunk):
+  """`_output` of the batch (batch-leading clean args and state of `_staged`)."""
+  return _chunked(lambda a, s0: _output(_problem(*a[:7]), a[2], a[3], s0, a[7], a[8]), (clean, s), chunk)
+
+
+def _straggler_rounds(clean, tol, s, stages, iters: int, chunk: int):
+  """The stages after the first on the CPU: one loop of rounds, each the next `chunk` problems not
+  converged and below the stage's iteration cap, run to it (the cap a traced value), so that the
+  program holds one copy of the iteration for all of them (one per stage with `STAGES`' gathered
+  sizes: the CPU runs a chunk at a time either way, so each stage's problems are the same rounds of
+  `chunk`). A stage ends when none of its problems is left; the answer is that of the per-stage
+  loops problem by problem (a problem's iterations do not depend on the others in its round).
+  Returns the state."""
+  size = s.z.shape[0]
+  caps = jnp.asarray([min(iters, c or iters) for c, _ in stages[1:]], jnp.int32)
+
+  def body(c):
+    st, s = c
+    k = caps[st]
+    todo = ~s.conv & (s.it < k)
+    idx = jnp.nonzero(todo, size=chunk, fill_value=size)[0]
+    take = lambda v: jnp.take(v, idx, axis=0, mode="clip")
+    sub = jax.tree.map(take, (clean, tol, s))
+    s_sub = _chunked(lambda a, t, s0: _run(_problem(*a[:7]), t, s0, k), sub, chunk)
+    s = jax.tree.map(lambda v, u: v.at[idx].set(u, mode="drop"), s, s_sub)
+    # the stage ends when this round took its last problems (none left: an empty round)
+    left = jnp.sum(todo) > chunk
+    return st + (~left).astype(jnp.int32), s
+
+  _, s = jax.lax.while_loop(lambda c: c[0] < len(caps), body,
+                            match_varying((jnp.zeros((), jnp.int32), s), clean, tol))
+  return s
 
 
 @functools.lru_cache(maxsize=None)

@@ -298,6 +298,28 @@ def test_one_problem_and_batched_paths_agree(problems, solve64):
   assert np.all(err[unique] < 1e-6), err[unique].max()
 
 
+def test_cpu_and_gpu_stage_schedules_agree(monkeypatch):
+  """After the first stage, the CPU runs the stragglers as one loop of `_CHUNK`-sized rounds
+  (`solver._straggler_rounds`) and other platforms as one loop per stage over gathered batches: the
+  same iterations per problem and the same answers (the second schedule forced on the CPU by a chunk
+  of None). Tiny stages and chunks, so that every stage takes several rounds."""
+  monkeypatch.setattr(solver, "STAGES", ((1, 1), (2, 2), (4, 4), (None, 8)))
+  monkeypatch.setattr(solver, "_MIN_STAGED", 1)
+  monkeypatch.setattr(solver, "_CHUNK", 16)
+  A, b, lo, hi, _ = make_families(np.random.default_rng(7), 40)
+  solve = lambda n: jax.jit(jax.vmap(qpjax.solve_box_lsq))(A[:n], b[:n], lo[:n], hi[:n])
+  # sizes no other test traces (the solver's traces are cached by shape, not by these settings)
+  x1, i1 = solve(317)
+  monkeypatch.setattr(solver, "_CHUNK", None)
+  x2, i2 = solve(318)
+  it1, it2 = np.asarray(i1.iterations), np.asarray(i2.iterations)[:317]
+  assert it1.max() > 4 and np.mean(it1 > 2) > 0.1  # stragglers reach the later stages
+  np.testing.assert_array_equal(it1, it2)
+  np.testing.assert_array_equal(np.asarray(i1.converged), np.asarray(i2.converged)[:317])
+  np.testing.assert_allclose(np.asarray(x1), np.asarray(x2)[:317], rtol=1e-12,
+                             atol=1e-14 * scale_of(lo[:317], hi[:317], np.asarray(x1)).max())
+
+
 def test_masked_face_solve_one_and_batched():
   """The masked SPD solve (`_linalg.masked_spd_solve`, one unrolled Cholesky) for one problem and
   for a batch (batch-trailing layout) is backward stable and keeps the fixed entries, on nearly
