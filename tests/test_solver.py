@@ -302,8 +302,9 @@ def test_cpu_and_gpu_stage_schedules_agree(monkeypatch):
   """After the first stage, the CPU runs the stragglers as one loop of `_CHUNK`-sized rounds
   (`solver._straggler_rounds`) and other platforms as one loop per stage over gathered batches: the
   same iterations per problem and the same answers (the second schedule forced on the CPU by a chunk
-  of None). Tiny stages and chunks, so that every stage takes several rounds."""
-  monkeypatch.setattr(solver, "STAGES", ((1, 1), (2, 2), (4, 4), (None, 8)))
+  of None). Tiny stages and chunks, so that the stragglers take several rounds; several stages in the
+rounds' loop are run by the family tests' staged batches (the real `STAGES`)."""
+  monkeypatch.setattr(solver, "STAGES", ((1, 1), (None, 4)))
   monkeypatch.setattr(solver, "_MIN_STAGED", 1)
   monkeypatch.setattr(solver, "_CHUNK", 16)
   A, b, lo, hi, _ = make_families(np.random.default_rng(7), 40)
