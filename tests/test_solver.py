@@ -303,7 +303,7 @@ def test_cpu_and_gpu_stage_schedules_agree(monkeypatch):
   (`solver._straggler_rounds`) and other platforms as one loop per stage over gathered batches: the
   same iterations per problem and the same answers (the second schedule forced on the CPU by a chunk
   of None). Tiny stages and chunks, so that the stragglers take several rounds; several stages in the
-rounds' loop are run by the family tests' staged batches (the real `STAGES`)."""
+  rounds' loop are run by the family tests' staged batches (the real `STAGES`)."""
   monkeypatch.setattr(solver, "STAGES", ((1, 1), (None, 4)))
   monkeypatch.setattr(solver, "_MIN_STAGED", 1)
   monkeypatch.setattr(solver, "_CHUNK", 16)
