@@ -573,7 +573,6 @@ def _chunked(f, args, chunk):
 def _staged(args, iters: int, chunk, warm: bool):
   """The batched solve (batch-leading args) in `STAGES`."""
   size = args[0].shape[0]
-  prob = lambda a: _problem(*a[:7])
   stages = STAGES if size >= _MIN_STAGED else ((None, 1),)
   first = min(iters, stages[0][0] or iters)
 
@@ -590,17 +589,20 @@ def _staged(args, iters: int, chunk, warm: bool):
     cap = -(-size // frac)
     todo = lambda s, k=k: ~s.conv & (s.it < k)
 
-    def round_(s, k=k, cap=cap, todo=todo):
-      """The next `cap` problems not converged and below k iterations, run to k (or converged); each
-      round takes them out of `todo`, so a stage ends after at most ceil(count / cap) rounds."""
-      idx = jnp.nonzero(todo(s), size=cap, fill_value=size)[0]
-      take = lambda v: jnp.take(v, idx, axis=0, mode="clip")
-      sub = jax.tree.map(take, (clean, tol, s))
-      s_sub = _chunked(lambda a, t, s0: _run(prob(a), t, s0, k), sub, chunk)
-      return jax.tree.map(lambda v, u: v.at[idx].set(u, mode="drop"), s, s_sub)
-
+    # each round takes `cap` problems out of `todo`: a stage ends after at most ceil(count / cap) rounds
+    round_ = lambda s, k=k, cap=cap, todo=todo: _round(clean, tol, s, todo(s), cap, k, chunk)
     s = jax.lax.while_loop(lambda s, todo=todo: jnp.any(todo(s)), round_, match_varying(s, clean, tol))
   return _output_all(clean, s, chunk)
+
+
+def _round(clean, tol, s, todo, cap: int, k, chunk):
+  """The first `cap` problems of the mask `todo` (batch-leading clean args, tolerances and state of
+  `_staged`) gathered, run to k iterations or converged, and put back."""
+  idx = jnp.nonzero(todo, size=cap, fill_value=todo.shape[0])[0]
+  take = lambda v: jnp.take(v, idx, axis=0, mode="clip")
+  sub = jax.tree.map(take, (clean, tol, s))
+  s_sub = _chunked(lambda a, t, s0: _run(_problem(*a[:7]), t, s0, k), sub, chunk)
+  return jax.tree.map(lambda v, u: v.at[idx].set(u, mode="drop"), s, s_sub)
 
 
 def _output_all(clean, s, chunk):
@@ -616,19 +618,14 @@ def _straggler_rounds(clean, tol, s, stages, iters: int, chunk: int):
   `chunk`). A stage ends when none of its problems is left; the answer is that of the per-stage
   loops problem by problem (a problem's iterations do not depend on the others in its round).
   Returns the state."""
-  size = s.z.shape[0]
   caps = jnp.asarray([min(iters, c or iters) for c, _ in stages[1:]], jnp.int32)
 
   def body(c):
     st, s = c
     k = caps[st]
     todo = ~s.conv & (s.it < k)
-    idx = jnp.nonzero(todo, size=chunk, fill_value=size)[0]
-    take = lambda v: jnp.take(v, idx, axis=0, mode="clip")
-    sub = jax.tree.map(take, (clean, tol, s))
-    s_sub = _chunked(lambda a, t, s0: _run(_problem(*a[:7]), t, s0, k), sub, chunk)
-    s = jax.tree.map(lambda v, u: v.at[idx].set(u, mode="drop"), s, s_sub)
-    # the stage ends when this round took its last problems (none left: an empty round)
+    s = _round(clean, tol, s, todo, chunk, k, chunk)
+    # the stage ends with the round that takes its last problems (an empty round if it had none)
     left = jnp.sum(todo) > chunk
     return st + (~left).astype(jnp.int32), s
 
