@@ -257,7 +257,7 @@ def row_basis(A, free, rtol):
     """The next basis vector from the row v and the basis so far Q (rows, some of them 0; None:
     none yet)."""
     for _ in range(2 if Q is not None else 0):  # materialised per pass (batch): v is used twice
-      v = barrier(v - rmatvec(Q, matvec(Q, v)), batch)
+      v = barrier(null_part(Q, v), batch)
     n2 = dot(v, v)
     keep = n2 > (rtol * rtol) * scale
     return jnp.where(keep[None], v * jax.lax.rsqrt(jnp.where(keep, n2, 1.0))[None], 0.0)
