@@ -492,7 +492,8 @@ class BenchSolverConfig:
   repeats: int = _S(5, "throughput: best of this many calls")
   latency_reps: int = _S(3000, "single calls per latency row (0: skip)")
   xla_small_loops: int = _S(0, "set XLA's CPU small-loop hoisting threshold to this many bytes before jax starts "
-                            "(qpjax.compile_control's one-kernel flag, e.g. 1048576; 0: leave XLA_FLAGS as it is)")
+                            "(qpjax.xla_cpu.small_loop_kernels: e.g. 65536 for compile_control's one-kernel step, "
+                            "16777216 for the batched solver's chunks; 0: leave XLA_FLAGS as it is)")
   cpu_devices: int = _S(1, "CPU: also time the throughput batches split over this many host devices (XLA_FLAGS "
                         "--xla_force_host_platform_device_count, set before jax starts; jax.shard_map), and the daqp "
                         "loop in as many processes: XLA runs one program on one core (1: one device only)")
@@ -526,7 +527,7 @@ def parse_args(argv=None) -> BenchSolverConfig:
   """
   r = CLI.parse(argv)
   r.at_least(sizes=1, iters=1, m=1, cpu_devices=1, acc_per_m=1, repeats=1, latency_reps=0, peer_max_batch=1,
-             control_episodes=0, control_steps=1, rows=1, rows_acc=1, rows_sizes=1)
+             control_episodes=0, control_steps=1, rows=1, rows_acc=1, rows_sizes=1, xla_small_loops=0)
   if not r.settings.sizes:
     raise QpjaxError(f"{r.where('sizes')}: no batch size given")
   if max(r.settings.rows, default=0) > 16:
@@ -539,8 +540,9 @@ def parse_args(argv=None) -> BenchSolverConfig:
 def _main(argv=None) -> int:
   args = parse_args(argv)
   if args.xla_small_loops:  # read when jax starts its CPU backend (below)
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_extra_options="
-                               f"xla_cpu_small_while_loop_byte_threshold={args.xla_small_loops}").strip()
+    from qpjax import xla_cpu
+    if not xla_cpu.small_loop_kernels(args.xla_small_loops, override=True):
+      _cli.warn(PROG, f"--xla-small-loops {args.xla_small_loops}: jax has started already, XLA's setting stays")
   _cli.host_devices(args.cpu_devices, PROG)
 
   import jax

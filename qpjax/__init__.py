@@ -5,6 +5,7 @@ The core (this package) is pure JAX: no MuJoCo import. Environments live in `env
 
 from qpjax import kinematics
 from qpjax import servo
+from qpjax import xla_cpu
 from qpjax.baselines import BaselineInfo
 from qpjax.baselines import gradient_projection
 from qpjax.baselines import inverse_jacobian
@@ -58,4 +59,5 @@ __all__ = [
     "staircase_speed",
     "velocity_bounds",
     "weighted_least_norm",
+    "xla_cpu",
 ]

@@ -9,7 +9,8 @@ controlled at 1 kHz from Python, `compile_control` removes both:
   warm start included: the output's ``[n:3n]`` slice is the next input's ``[-2n:]`` slice;
 * the step is compiled ahead of time (``jax.jit(...).lower(...).compile()``), for the limits,
   period and options given, and wrapped in a while loop of one trip (`_one_kernel`). With
-  XLA's small-loop hoisting enabled in the process (before jax starts)::
+  XLA's small-loop hoisting enabled in the process (before jax starts; or
+  ``qpjax.xla_cpu.small_loop_kernels(65536)`` before the first jax computation)::
 
       XLA_FLAGS=--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=65536
 

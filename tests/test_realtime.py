@@ -1,5 +1,7 @@
 """compile_control: the packed, compiled control step gives qp_control's answer (cold and warm)."""
 
+import os
+
 import jax
 import numpy as np
 import pytest
@@ -18,6 +20,8 @@ def test_packed_step_is_qp_control_cold_and_warm():
   lim = _lim()
   ctl = qpjax.compile_control(lim, H, 4)
   assert (ctl.n, ctl.m) == (7, 4) and ctl.dtype == np.float64
+  if qpjax.xla_cpu.threshold_in(os.environ.get("XLA_FLAGS", "")) is None:  # XLA's default: many kernels
+    assert not ctl.one_kernel
   ref = jax.jit(lambda q, qd, A, b, al, au: qpjax.qp_control(lim, q, qd, A, b, H, active0=(al, au)))
   rng = np.random.default_rng(0)
   y = np.zeros(3 * 7 + 3)
@@ -51,3 +55,40 @@ def test_compile_control_rejects_unpacked_options():
     qpjax.compile_control(_lim(), H, 4, active0=(np.zeros(7, bool),) * 2)
   with pytest.raises(qpjax.QpjaxError):
     qpjax.compile_control(_lim(), H, 0)
+
+
+def test_small_loop_flag_strings():
+  """`qpjax.xla_cpu`: the threshold set in, read from and removed from an XLA_FLAGS string, other flags and
+  other extra backend options kept."""
+  from qpjax import xla_cpu
+  key = "xla_cpu_small_while_loop_byte_threshold"
+  f = xla_cpu.with_threshold("--xla_foo=1 --xla_backend_extra_options=a=1", 4096)
+  assert f == f"--xla_foo=1 --xla_backend_extra_options=a=1,{key}=4096"
+  assert xla_cpu.threshold_in(f) == 4096 and xla_cpu.threshold_in("--xla_foo=1") is None
+  assert xla_cpu.with_threshold(f, 8) == f"--xla_foo=1 --xla_backend_extra_options=a=1,{key}=8"
+  assert xla_cpu.with_threshold(f, None) == "--xla_foo=1 --xla_backend_extra_options=a=1"
+  assert xla_cpu.with_threshold(f"--xla_backend_extra_options={key}=5", None) == ""
+
+
+def test_small_loop_kernels_is_a_process_setting(monkeypatch):
+  """Before jax starts (a fresh process) the setting makes compile_control's step one kernel; in this process,
+  whose jax has started, it changes nothing and says so; a user's own threshold stays unless overridden."""
+  import subprocess
+  import sys
+  from qpjax import xla_cpu
+  monkeypatch.setenv("XLA_FLAGS", "--xla_foo_unused=1")
+  jax.numpy.zeros(1).block_until_ready()  # this process's backend is started
+  assert not xla_cpu.small_loop_kernels(65536)
+  assert xla_cpu.threshold_in(xla_cpu.os.environ["XLA_FLAGS"]) is None
+  with pytest.raises(qpjax.QpjaxError, match="threshold"):
+    xla_cpu.small_loop_kernels(-1)
+  code = ("import numpy as np, qpjax\n"
+          "assert qpjax.xla_cpu.small_loop_kernels(65536)\n"
+          "assert not qpjax.xla_cpu.small_loop_kernels(1024)\n"  # the threshold set stays
+          "lim = qpjax.JointLimits(q_min=-np.ones(3), q_max=np.ones(3), v_max=1.0, a_max=10.0)\n"
+          "print(qpjax.compile_control(lim, 0.01, m=1).one_kernel)\n")
+  env = {k: v for k, v in xla_cpu.os.environ.items() if k != "XLA_FLAGS"}
+  env["JAX_PLATFORMS"] = "cpu"
+  out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+  assert out.returncode == 0, out.stderr
+  assert out.stdout.strip().splitlines()[-1] == "True"
