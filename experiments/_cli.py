@@ -96,12 +96,8 @@ def host_devices(n: int, prog: str) -> None:
   Other backends (GPU) are unaffected; their devices are used as they are."""
   if n <= 1:
     return
-  try:
-    from jax._src import xla_bridge
-    started = xla_bridge.backends_are_initialized()
-  except (ImportError, AttributeError):
-    started = False
-  if started:
+  from qpjax.xla_cpu import backends_started
+  if backends_started():
     warn(prog, f"--cpu-devices {n}: jax has started already, its device count stays")
     return
   flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "xla_force_host_platform_device_count" not in f]

@@ -31,8 +31,8 @@ _KEY = "xla_cpu_small_while_loop_byte_threshold"
 _OPT = "--xla_backend_extra_options="
 
 
-def _started() -> bool:
-  """Whether jax has started its backends (XLA has read XLA_FLAGS)."""
+def backends_started() -> bool:
+  """Whether jax has started its backends (XLA has read XLA_FLAGS: a change to it no longer applies)."""
   try:
     from jax._src import xla_bridge
     return bool(xla_bridge.backends_are_initialized())
@@ -92,7 +92,7 @@ def small_loop_kernels(threshold: int | None = DEFAULT_THRESHOLD, *, override: b
   current = threshold_in(flags)
   if current == threshold:  # already so (set before jax started, as far as this process can tell)
     return True
-  if _started() or (current is not None and not override):
+  if backends_started() or (current is not None and not override):
     return False
   new = with_threshold(flags, threshold)
   if new:
