@@ -84,7 +84,10 @@ def test_small_loop_kernels_is_a_process_setting(monkeypatch):
     xla_cpu.small_loop_kernels(-1)
   code = ("import numpy as np, qpjax\n"
           "assert qpjax.xla_cpu.small_loop_kernels(65536)\n"
-          "assert not qpjax.xla_cpu.small_loop_kernels(1024)\n"  # the threshold set stays
+          "assert not qpjax.xla_cpu.small_loop_kernels(1024)\n"  # the threshold set stays ...
+          "assert qpjax.xla_cpu.small_loop_kernels(2048, override=True)\n"  # ... unless overridden
+          "assert qpjax.xla_cpu.threshold_in(__import__('os').environ['XLA_FLAGS']) == 2048\n"
+          "assert qpjax.xla_cpu.small_loop_kernels(65536, override=True)\n"
           "lim = qpjax.JointLimits(q_min=-np.ones(3), q_max=np.ones(3), v_max=1.0, a_max=10.0)\n"
           "print(qpjax.compile_control(lim, 0.01, m=1).one_kernel)\n")
   env = {k: v for k, v in xla_cpu.os.environ.items() if k != "XLA_FLAGS"}
