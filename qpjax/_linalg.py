@@ -16,21 +16,40 @@ throughput, and it calls `jax.lax.linalg` (a library factorisation and two trian
 `barrier` materialises values. Without it XLA's fusion recomputes a shared chain once per
 consumer (up to 9x duplication measured), and LLVM may rewrite a fused forward + backward
 substitution in a way that loses backward stability (measured: residual 2e-7 instead of
-2e-16 for a nearly singular system, under jit + vmap only).
+2e-16 for a nearly singular system, under jit + vmap only). That is the CPU's trade; a GPU, where a pass
+over memory costs more than recomputing a chain of elementwise operations, traces the solver's batch
+program inside `fused` (no barriers; `row_basis` unrolled; `qpjax.solver._gpu_staged`).
 """
 
 from __future__ import annotations
+
+import contextlib
+import contextvars
 
 import jax
 import jax.numpy as jnp
 
 from qpjax.numerics import match_varying
 
+_BARRIERS = contextvars.ContextVar("qpjax_linalg_barriers", default=True)
+
 
 def barrier(tree, on=True):
   """`lax.optimization_barrier`: the values are computed once, here (off: identity, for
-  code that is differentiated in reverse mode: the barrier has no transpose)."""
-  return jax.lax.optimization_barrier(tree) if on else tree
+  code that is differentiated in reverse mode: the barrier has no transpose; and inside
+  `fused`)."""
+  return jax.lax.optimization_barrier(tree) if on and _BARRIERS.get() else tree
+
+
+@contextlib.contextmanager
+def fused():
+  """Code traced inside leaves every `barrier` out, so that XLA fuses (and recomputes) freely:
+  a trace-time setting, for a platform where recomputation is cheaper than memory traffic."""
+  token = _BARRIERS.set(False)
+  try:
+    yield
+  finally:
+    _BARRIERS.reset(token)
 
 
 def bcast(v, like):
@@ -262,7 +281,7 @@ def row_basis(A, free, rtol):
     keep = n2 > (rtol * rtol) * scale
     return jnp.where(keep[None], v * jax.lax.rsqrt(jnp.where(keep, n2, 1.0))[None], 0.0)
 
-  if batch:  # rows not yet set are 0
+  if _rows_in_a_loop(batch):  # rows not yet set are 0
     step = lambda i, Q: jax.lax.dynamic_update_index_in_dim(
         Q, basis_vector(jax.lax.dynamic_index_in_dim(Af, i, 0, keepdims=False), Q), i, 0)
     return jax.lax.fori_loop(0, k, step, match_varying(jnp.zeros_like(Af), Af))
@@ -270,6 +289,12 @@ def row_basis(A, free, rtol):
   for i in range(1, k):  # one problem: unrolled, against the rows set so far
     q.append(basis_vector(Af[i], jnp.stack(q)))
   return jnp.stack(q)
+
+
+def _rows_in_a_loop(batch):
+  """`row_basis` loops over the rows for a batch (one copy of its step: the CPU's compile time), unless traced
+  inside `fused` (a GPU: the unrolled steps fuse, without a loop's update of Q in memory)."""
+  return batch and _BARRIERS.get()
 
 
 def row_solve(A, Q, c):

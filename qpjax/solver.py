@@ -419,11 +419,18 @@ def _init(A, b, lo, hi, w, eps, damping, al, au, warm: bool = True):
   return p, tol, s
 
 
-def _run(p: _Problem, tol: _Tol, s: _State, iters: int) -> _State:
-  """Iterate until every problem is converged or has run `iters` iterations."""
+def _run(p: _Problem, tol: _Tol, s: _State, iters: int, trip: int = 1) -> _State:
+  """Iterate until every problem is converged or has run `iters` iterations, `trip` iterations
+  per trip of the loop (each one masked by its own test: the same answer for any `trip`; a GPU
+  pays a launch and a copy of the loop's predicate per trip, `GPU_TRIP`)."""
   todo = lambda s: ~s.conv & (s.it < iters)
-  return jax.lax.while_loop(lambda s: jnp.any(todo(s)), lambda s: _step(p, tol, s, todo(s)),
-                            match_varying(s, p, tol))
+
+  def body(s):
+    for _ in range(trip):
+      s = _step(p, tol, s, todo(s))
+    return s
+
+  return jax.lax.while_loop(lambda s: jnp.any(todo(s)), body, match_varying(s, p, tol))
 
 
 def _iterate_impl(A, b, lo, hi, w, eps, damping, al, au, x0, iters, warm):
@@ -552,6 +559,10 @@ def _to_leading(v):
 # of rounds of `_CHUNK` problems (`_straggler_rounds`): one copy for all of them.
 STAGES = ((4, 1), (8, 2), (16, 8), (48, 32), (None, 256))
 _MIN_STAGED = 2048  # smaller batches run in one stage
+# Iterations per trip of the iteration loop on a GPU (`_run`), where each trip costs a graph launch and a
+# copy of the loop's predicate to the host: measured on one H100 at B = 1M float32, the straggler stages
+# (a few thousand problems, up to 150 iterations) are bound by that latency (docs/bench_solver_gpu.md).
+GPU_TRIP = 2
 
 
 def _chunked(f, args, chunk):
@@ -570,8 +581,8 @@ def _chunked(f, args, chunk):
   return jax.tree.map(lambda v: v.reshape((nc * chunk,) + v.shape[2:])[:size], o)
 
 
-def _staged(args, iters: int, chunk, warm: bool):
-  """The batched solve (batch-leading args) in `STAGES`."""
+def _staged(args, iters: int, chunk, warm: bool, trip: int = 1):
+  """The batched solve (batch-leading args) in `STAGES`, `trip` iterations per loop trip (`_run`)."""
   size = args[0].shape[0]
   stages = STAGES if size >= _MIN_STAGED else ((None, 1),)
   first = min(iters, stages[0][0] or iters)
@@ -579,7 +590,7 @@ def _staged(args, iters: int, chunk, warm: bool):
   def stage1(A, b, lo, hi, w, eps, damping, al, au, x0):
     A, b, lo, hi, w, x0, bad = _sanitize(A, b, lo, hi, w, x0)
     p, tol, s0 = _init(A, b, lo, hi, w, eps, damping, al, au, warm)
-    return (A, b, lo, hi, w, eps, damping, x0, bad), tol, _run(p, tol, s0, first)
+    return (A, b, lo, hi, w, eps, damping, x0, bad), tol, _run(p, tol, s0, first, trip)
 
   clean, tol, s = _chunked(stage1, tuple(args), chunk)
   if chunk is not None and len(stages) > 1:
@@ -590,18 +601,18 @@ def _staged(args, iters: int, chunk, warm: bool):
     todo = lambda s, k=k: ~s.conv & (s.it < k)
 
     # each round takes `cap` problems out of `todo`: a stage ends after at most ceil(count / cap) rounds
-    round_ = lambda s, k=k, cap=cap, todo=todo: _round(clean, tol, s, todo(s), cap, k, chunk)
+    round_ = lambda s, k=k, cap=cap, todo=todo: _round(clean, tol, s, todo(s), cap, k, chunk, trip)
     s = jax.lax.while_loop(lambda s, todo=todo: jnp.any(todo(s)), round_, match_varying(s, clean, tol))
   return _output_all(clean, s, chunk)
 
 
-def _round(clean, tol, s, todo, cap: int, k, chunk):
+def _round(clean, tol, s, todo, cap: int, k, chunk, trip: int = 1):
   """The first `cap` problems of the mask `todo` (batch-leading clean args, tolerances and state of
   `_staged`) gathered, run to k iterations or converged, and put back."""
   idx = jnp.nonzero(todo, size=cap, fill_value=todo.shape[0])[0]
   take = lambda v: jnp.take(v, idx, axis=0, mode="clip")
   sub = jax.tree.map(take, (clean, tol, s))
-  s_sub = _chunked(lambda a, t, s0: _run(_problem(*a[:7]), t, s0, k), sub, chunk)
+  s_sub = _chunked(lambda a, t, s0: _run(_problem(*a[:7]), t, s0, k, trip), sub, chunk)
   return jax.tree.map(lambda v, u: v.at[idx].set(u, mode="drop"), s, s_sub)
 
 
@@ -646,11 +657,25 @@ def _iterate(iters: int, warm: bool):
     args = [a if bt else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
             for a, bt in zip(args, in_batched)]
     out = jax.lax.platform_dependent(
-        *args, cpu=lambda *a: _staged(a, iters, _CHUNK, warm),
-        default=lambda *a: _staged(a, iters, None, warm))
+        *args, cpu=lambda *a: _cpu_staged(a, iters, warm), default=lambda *a: _gpu_staged(a, iters, warm))
     return out, jax.tree.map(lambda _: True, out)
 
   return f
+
+
+def _cpu_staged(args, iters: int, warm: bool):
+  """The batch on the CPU: `_staged` in chunks of `_CHUNK` problems."""
+  return _staged(args, iters, _CHUNK, warm)
+
+
+def _gpu_staged(args, iters: int, warm: bool):
+  """The batch on a GPU (any platform but the CPU): `_staged` over the whole batch, `GPU_TRIP` iterations per
+  loop trip, traced inside `qpjax._linalg.fused` (no materialisation barriers, `row_basis` unrolled): on a GPU
+  a recomputed chain of elementwise operations costs less than a pass over memory. Measured on one H100 at
+  B = 1M against the barriers, one iteration per trip and the looped row basis: float32 1.22x (26.1 against
+  32.0 ms), float64 1.24x; the same answers to rounding (docs/bench_solver_gpu.md)."""
+  with la.fused():
+    return _staged(args, iters, None, warm, GPU_TRIP)
 
 
 def _final(A, b, lo, hi, w, eps, damping, zbar, at_lo, at_hi, x_loop):

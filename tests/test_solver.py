@@ -416,3 +416,29 @@ def test_invalid_arguments_raise():
     qpjax.solve_box_lsq(np.ones((2, 3)), np.ones(2), -1, 1, eps=1e-6)
   with pytest.raises(qpjax.QpjaxError, match="damping"):
     qpjax.solve_box_lsq(np.ones((2, 3)), np.ones(2), -1, 1, damping=-1.0)
+
+
+def test_gpu_program_traced_on_the_cpu(monkeypatch):
+  """The GPU's batch program (`solver._gpu_staged`: gathered stages, `GPU_TRIP` iterations per loop trip, no
+  materialisation barriers, `row_basis` unrolled), traced and run on the CPU in place of the CPU's: the
+  iteration cap holds inside a trip (each iteration masked by its own test), and every problem below it is
+  converged, in the box and within TOL of the exact optimum, as with the CPU's program."""
+  monkeypatch.setattr(solver, "STAGES", ((3, 1), (None, 4)))  # odd caps: inside a trip of two
+  monkeypatch.setattr(solver, "_MIN_STAGED", 1)
+  assert solver.GPU_TRIP == 2
+  A, b, lo, hi, _ = make_families(np.random.default_rng(11), 40)
+  _, f_ref = exact_optimum(A, b, lo, hi)
+  # sizes no other test traces (the solver's traces are cached by shape, not by these settings)
+  lower = lambda n: jax.jit(jax.vmap(lambda *a: qpjax.solve_box_lsq(*a, iters=7))).lower(
+      A[:n], b[:n], lo[:n], hi[:n])
+  cpu = jax.default_backend() == "cpu"  # on a GPU both programs are the GPU's
+  assert lower(319).as_text().count("optimization_barrier") > (10 if cpu else -1)  # the CPU's program
+  monkeypatch.setattr(solver, "_cpu_staged", solver._gpu_staged)
+  low = lower(320)
+  assert low.as_text().count("optimization_barrier") == 0  # the GPU's
+  # the CPU compiles the GPU's large fused kernels slowly; unoptimised, the program is the same
+  x, info = low.compile({"xla_backend_optimization_level": 0})(A, b, lo, hi)
+  x, it, conv = np.asarray(x), np.asarray(info.iterations), np.asarray(info.converged)
+  assert it.max() == 7 and np.sum(it == 7) > 0 and np.mean(conv) > 0.8
+  assert np.all(conv | (it == 7)) and np.all((x >= lo) & (x <= hi))
+  assert np.max(objective_error(A, b, x, f_ref)[conv]) <= TOL
