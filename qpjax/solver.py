@@ -656,11 +656,21 @@ def _iterate(iters: int, warm: bool):
   def _rule(axis_size, in_batched, *args):
     args = [a if bt else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
             for a, bt in zip(args, in_batched)]
-    out = jax.lax.platform_dependent(
-        *args, cpu=lambda *a: _cpu_staged(a, iters, warm), default=lambda *a: _gpu_staged(a, iters, warm))
+    cpu = lambda *a: _cpu_staged(a, iters, warm)
+    gpu = (lambda *a: _gpu_staged(a, iters, warm)) if _traces_gpu_program() else cpu
+    out = jax.lax.platform_dependent(*args, cpu=cpu, default=gpu)  # one branch when both are `cpu`
     return out, jax.tree.map(lambda _: True, out)
 
   return f
+
+
+def _traces_gpu_program() -> bool:
+  """Whether a batch's program carries the GPU's trace beside the CPU's (`jax.lax.platform_dependent`
+  traces every branch and lowers the one of the platform): not in a process whose default backend is
+  the CPU, where it would only add tracing time to every batched program (measured: +8 % on
+  tests/test_float32.py). Such a process therefore lowers the CPU's program for any platform
+  (`jax.export` for a GPU from a machine without one: the CPU's schedule, correct and slower)."""
+  return jax.default_backend() != "cpu"
 
 
 def _cpu_staged(args, iters: int, warm: bool):
