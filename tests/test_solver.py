@@ -419,13 +419,12 @@ def test_invalid_arguments_raise():
 
 
 def test_gpu_program_traced_on_the_cpu(monkeypatch):
-  """The GPU's batch program (`solver._gpu_staged`: gathered stages, `GPU_TRIP` iterations per loop trip, no
-  materialisation barriers, `row_basis` unrolled), traced and run on the CPU in place of the CPU's: the
-  iteration cap holds inside a trip (each iteration masked by its own test), and every problem below it is
-  converged, in the box and within TOL of the exact optimum, as with the CPU's program."""
-  monkeypatch.setattr(solver, "STAGES", ((3, 1), (None, 4)))  # odd caps: inside a trip of two
-  monkeypatch.setattr(solver, "_MIN_STAGED", 1)
-  assert solver.GPU_TRIP == 2
+  """The GPU's batch program (`solver._gpu_staged`: `GPU_TRIP` iterations per loop trip, no materialisation
+  barriers, `row_basis` unrolled), traced and run on the CPU in place of the CPU's: the iteration cap holds
+  inside a trip (each iteration masked by its own test), and every problem below it is converged, in the box
+  and within TOL of the exact optimum, as with the CPU's program. One stage (a batch below `_MIN_STAGED`): the
+  stages' gathered rounds are test_cpu_and_gpu_stage_schedules_agree's."""
+  assert solver.GPU_TRIP == 2  # the cap of 7 below is inside a trip
   A, b, lo, hi, _ = make_families(np.random.default_rng(11), 40)
   _, f_ref = exact_optimum(A, b, lo, hi)
   # sizes no other test traces (the solver's traces are cached by shape, not by these settings)
