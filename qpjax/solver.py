@@ -133,7 +133,10 @@ class SolveInfo(NamedTuple):
     nonfinite: () bool, the input held NaN/inf (A, b, weights; NaN in lo/hi); the
       output is then the fallback: the box point nearest to x0 (or to 0).
     converged: () bool, the iteration stopped on its optimality test (no violated
-      bound, no negative multiplier) rather than on the iteration cap.
+      bound, no negative multiplier) rather than on the iteration cap. When it did not,
+      the answer is the better (by the objective) of the last iterate and the fallback
+      point, the box point nearest to x0 (or to 0): an uncertified answer is never worse
+      than that point (float32's rare problems beyond its precision; a small `iters`).
   """
 
   residual: jax.Array
@@ -452,6 +455,7 @@ class _Out(NamedTuple):
   exact: jax.Array  # () bool, ||W(Ax - b)|| <= rtol ||W b||
   zbar: jax.Array  # (n) centre of the last face solve (for the derivative)
   bad: jax.Array  # () bool, non-finite input: x is the fallback, the box point nearest x0
+  back: jax.Array  # () bool, not converged and the fallback point better than the last iterate: x is it
 
 
 def _face_point(p: _Problem, s: _State):
@@ -523,10 +527,15 @@ def _face_point(p: _Problem, s: _State):
 
 def _output(p: _Problem, lo, hi, s: _State, x0, bad) -> _Out:
   """The answer x = z / D (bound values exact) and its diagnostics, from the final state;
-  for a non-finite input the fallback, the box point nearest to x0."""
+  for a non-finite input the fallback, the box point nearest to x0, and for a problem not
+  converged the better of the two (`SolveInfo.converged`)."""
   w = jnp.where
   x = w(s.wl, lo, w(s.wu, hi, jnp.clip(_face_point(p, s) / p.d, lo, hi)))
-  x = _finite_or_zero(w(la.bcast(bad, x), jnp.clip(x0, lo, hi), x))
+  xf = jnp.clip(x0, lo, hi)
+  f = lambda x: (lambda r: la.dot(r, r) + p.delta * la.dot(x, x))(_residual_z(p, p.d * x))
+  back = ~bad & ~s.conv & (f(xf) < f(x))
+  fb = bad | back
+  x = _finite_or_zero(w(la.bcast(fb, x), xf, x))
   z = p.d * x
   r = _residual_z(p, z)
   g = _grad(p, z, r)  # the gradient of f in scaled variables
@@ -535,10 +544,10 @@ def _output(p: _Problem, lo, hi, s: _State, x0, bad) -> _Out:
   rr = la.dot(r, r)
   objective = 0.5 * rr + 0.5 * p.delta * la.dot(x, x)
   exact = fits_exactly(rr, la.dot(p.b, p.b))
-  at_lo = w(la.bcast(bad, x), x <= lo, s.wl)
-  at_hi = w(la.bcast(bad, x), (x >= hi) & ~at_lo, s.wu)
+  at_lo = w(la.bcast(fb, x), x <= lo, s.wl)
+  at_hi = w(la.bcast(fb, x), (x >= hi) & ~at_lo, s.wu)
   return _Out(x, at_lo, at_hi, s.it, s.conv & ~bad, w(bad, jnp.inf, residual),
-              w(bad, jnp.inf, objective), exact & ~bad, s.zbar, bad)
+              w(bad, jnp.inf, objective), exact & ~bad, s.zbar, bad, back)
 
 
 def _to_trailing(v):
@@ -754,7 +763,8 @@ def solve_box_lsq(A, b, lo, hi, weights=None, eps=DEFAULT_EPS, iters: int = DEFA
     iters: static cap on the iterations (default 150); the loop stops earlier when every
       problem is converged. A cold start needs about one iteration per active bound, and
       one more for the proximal refinement; a warm start from the right set needs one.
-    x0: optional (n,) point for the non-finite fallback (the box point nearest to it).
+    x0: optional (n,) point of the fallback (the box point nearest to it): the answer to a
+      non-finite input, and the bound on the objective of an answer not converged.
     active0: optional warm start, a pair of (n,) bool masks (at_lower, at_upper), e.g.
       the previous control step's `info.at_lower, info.at_upper`; it changes the number of
       iterations, not the objective (nor the point, where the minimiser is unique).
@@ -836,11 +846,14 @@ def _solve_jvp(iters, warm, primals, tangents):
     return _final(A, b, lo, hi, w, eps, damping, o.zbar, o.at_lo, o.at_hi, o.x)
 
   _, dx = jax.jvp(final, primals[:7], tangents[:7])
-  dx = jnp.where(o.bad, 0.0, dx)
+  # the fallback point clip(x0, lo, hi) of a problem not converged (`_output`), differentiated as that
+  fallback = lambda lo, hi, x0: jnp.clip(_finite_or_zero(x0), lo, jnp.maximum(hi, lo))
+  _, dxf = jax.jvp(fallback, (primals[2], primals[3], primals[9]), (tangents[2], tangents[3], tangents[9]))
+  dx = jnp.where(o.bad, 0.0, jnp.where(o.back, dxf, dx))
   zero = jnp.zeros_like
   f0 = zero_tangent
   return o, _Out(dx, f0(o.at_lo), f0(o.at_hi), f0(o.it), f0(o.conv), zero(o.residual),
-                 zero(o.objective), f0(o.exact), zero(o.zbar), f0(o.bad))
+                 zero(o.objective), f0(o.exact), zero(o.zbar), f0(o.bad), f0(o.back))
 
 
 def _posed(A, b, w, damping):

@@ -441,3 +441,31 @@ def test_gpu_program_traced_on_the_cpu(monkeypatch):
   assert it.max() == 7 and np.sum(it == 7) > 0 and np.mean(conv) > 0.8
   assert np.all(conv | (it == 7)) and np.all((x >= lo) & (x <= hi))
   assert np.max(objective_error(A, b, x, f_ref)[conv]) <= TOL
+
+
+def test_unconverged_answer_is_never_worse_than_the_fallback_point():
+  """An answer the iteration did not certify (here: a cap of one iteration) is never worse, by the objective,
+  than the fallback point clip(x0, lo, hi) (`SolveInfo.converged`); where the point is better it is the answer,
+  with its bounds reported and its derivative (that of the clip)."""
+  rng = np.random.default_rng(5)
+  A, b, lo, hi, _ = make_families(rng, 16)
+  x0 = rng.uniform(-1, 1, lo.shape) * (hi - lo) + 0.5 * (lo + hi)  # some inside the box, some outside
+  t = [rng.standard_normal(lo.shape) for _ in range(3)]
+
+  def one(A, b, lo, hi, x0, *t):
+    return jax.jvp(lambda lo, hi, x0: qpjax.solve_box_lsq(A, b, lo, hi, x0=x0, iters=1), (lo, hi, x0), tuple(t))
+
+  (x, info), (dx, _) = jax.jit(jax.vmap(one))(A, b, lo, hi, x0, *t)
+  x, dx, conv = np.asarray(x), np.asarray(dx), np.asarray(info.converged)
+  xf = np.clip(x0, lo, hi)
+  f, ff = objective(A, b, x), objective(A, b, xf)
+  assert np.all((x >= lo) & (x <= hi))
+  assert np.all(conv | (f <= ff * (1 + 1e-12) + 1e-300))
+  back = ~conv & np.all(x == xf, axis=1)
+  assert 0 < back.sum() < (~conv).sum()  # the rule acts, and not on every unconverged problem
+  np.testing.assert_array_equal(np.asarray(info.at_lower)[back], (x <= lo)[back])
+  np.testing.assert_array_equal(np.asarray(info.at_upper)[back], ((x >= hi) & (x > lo))[back])
+  d_clip = np.where(x0 < lo, t[0], np.where(x0 > hi, t[1], t[2]))
+  kink = (lo == hi) | (x0 == lo) | (x0 == hi)  # the clip's derivative is one-sided there
+  sel = back[:, None] & ~kink
+  np.testing.assert_allclose(dx[sel], d_clip[sel], rtol=0, atol=1e-12)
