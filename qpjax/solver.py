@@ -70,7 +70,9 @@ unrolled in `qpjax._linalg`.
 At most `iters` iterations run. A converged problem (no violated bound, no negative
 multiplier) is a fixed point of the iteration, and the loop stops as soon as every
 problem of the batch (on the CPU: of each chunk of `_CHUNK` problems) is converged, so
-the result is that of exactly `iters` iterations at the cost of the ones needed.
+the result is that of exactly `iters` iterations at the cost of the ones needed. A problem
+not converged at the cap gets the better, by the objective, of its last iterate and the
+fallback point clip(x0, lo, hi) (`_output`): an uncertified answer is never worse than that.
 
 **Differentiation** is implicit, through the final active set (SPEC section 4): the
 iteration runs under `stop_gradient` and only decides the face; the output is the final
