@@ -43,8 +43,9 @@ def barrier(tree, on=True):
 
 @contextlib.contextmanager
 def fused():
-  """Code traced inside leaves every `barrier` out, so that XLA fuses (and recomputes) freely:
-  a trace-time setting, for a platform where recomputation is cheaper than memory traffic."""
+  """Code traced inside leaves every `barrier` out, so that XLA fuses (and recomputes) freely, and
+  `row_basis` unrolls its rows for a batch too: a trace-time setting, for a platform where
+  recomputation is cheaper than memory traffic."""
   token = _BARRIERS.set(False)
   try:
     yield
