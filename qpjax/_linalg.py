@@ -44,7 +44,7 @@ def barrier(tree, on=True):
 @contextlib.contextmanager
 def fused():
   """Code traced inside leaves every `barrier` out, so that XLA fuses (and recomputes) freely, and
-  `row_basis` unrolls its rows for a batch too: a trace-time setting, for a platform where
+  `row_basis` unrolls its rows (elsewhere a loop): a trace-time setting, for a platform where
   recomputation is cheaper than memory traffic."""
   token = _BARRIERS.set(False)
   try:
@@ -262,11 +262,12 @@ def row_basis(A, free, rtol):
   projector onto the null space of :math:`A_F` (within the free columns) is
   :math:`v \mapsto v - Q^T Q v` (`null_part`).
 
-  Each step orthogonalises against all of Q (its rows not yet set are 0). For a batch the steps
-  are a loop over the rows (`lax.fori_loop`): one copy of the step in the program whatever k
-  (unrolled over the rows, the solver's batched programs compiled markedly slower); one problem
-  runs them unrolled, as a loop's iterations each cost a few kernel launches (measured: +20 to
-  +45 us on one problem's solve).
+  Each step orthogonalises against all of Q (its rows not yet set are 0). The steps are a loop over
+  the rows (`lax.fori_loop`): one copy of the step in the program whatever k. Unrolled, the programs
+  compile markedly slower, for one problem too, where the loop also runs no slower (measured, one
+  problem's jitted solve on the 2-core CPU: 4 x 7 compile 2.0-2.3 -> 1.8-2.2 s, median latency
+  38-45 -> 29-45 us; 16 x 12 compile 11.4-14.6 -> 6.1-7.1 s, latency 289-482 -> 179-196 us). Inside
+  `fused` (a GPU's batch) they are unrolled: the steps fuse, without a loop's update of Q in memory.
   """
   k = A.shape[0]
   Af = jnp.where(free[None], A, 0.0)
@@ -282,20 +283,20 @@ def row_basis(A, free, rtol):
     keep = n2 > (rtol * rtol) * scale
     return jnp.where(keep[None], v * jax.lax.rsqrt(jnp.where(keep, n2, 1.0))[None], 0.0)
 
-  if _rows_in_a_loop(batch):  # rows not yet set are 0
+  if _rows_in_a_loop():  # rows not yet set are 0
     step = lambda i, Q: jax.lax.dynamic_update_index_in_dim(
         Q, basis_vector(jax.lax.dynamic_index_in_dim(Af, i, 0, keepdims=False), Q), i, 0)
     return jax.lax.fori_loop(0, k, step, match_varying(jnp.zeros_like(Af), Af))
   q = [basis_vector(Af[0], None)]
-  for i in range(1, k):  # one problem: unrolled, against the rows set so far
+  for i in range(1, k):  # inside `fused`: unrolled, against the rows set so far
     q.append(basis_vector(Af[i], jnp.stack(q)))
   return jnp.stack(q)
 
 
-def _rows_in_a_loop(batch):
-  """`row_basis` loops over the rows for a batch (one copy of its step: the CPU's compile time), unless traced
-  inside `fused` (a GPU: the unrolled steps fuse, without a loop's update of Q in memory)."""
-  return batch and _BARRIERS.get()
+def _rows_in_a_loop():
+  """`row_basis` loops over the rows (one copy of its step), unless traced inside `fused` (a GPU's batch: the
+  unrolled steps fuse, without a loop's update of Q in memory)."""
+  return _BARRIERS.get()
 
 
 def row_solve(A, Q, c):
