@@ -1,23 +1,35 @@
-r"""XLA's CPU backend: small while loops as one kernel each (a process setting, made before jax starts).
+r"""XLA's CPU backend options that are process settings, made before jax starts: small while loops as one
+kernel each (`small_loop_kernels`) and the legacy fusion emitters (`legacy_fusion_emitters`).
 
-XLA's CPU runtime executes a compiled program as a sequence of kernels ("thunks"), one per fused
-operation, at a fixed cost of a few tenths of a microsecond each. The solver's iteration is a while loop
-of ~50-60 fused operations per step (an unrolled 7 x 7 masked Cholesky, its substitutions, the
-multipliers, the ratio test and the certificate), run on one problem or on a chunk of 256 (`qpjax.solver`):
-there the kernels' fixed cost is a large part of the time. XLA's CPU compiler emits a while loop whose
-iteration touches fewer bytes than the extra backend option ``xla_cpu_small_while_loop_byte_threshold``
-(1 KiB by default in jax 0.11) as ONE kernel, which removes that cost. The option is read from
-``XLA_FLAGS`` when jax starts its CPU backend, for every program of the process; `jax.jit`'s
-``compiler_options`` do not take it (a map-valued option).
+Both are extra backend options, read from ``XLA_FLAGS`` when jax starts its CPU backend, for every program of
+the process; `jax.jit`'s ``compiler_options`` do not take them (a map-valued option). The functions below set
+them in ``os.environ["XLA_FLAGS"]``: call them before the first jax computation of the process (importing jax
+and defining jitted functions is fine). GPU programs are unaffected.
 
-`small_loop_kernels` sets it in ``os.environ["XLA_FLAGS"]``: call it before the first jax computation of
-the process (`experiments.bench_solver`'s ``--xla-small-loops BYTES`` does). It is a trade, measured with jax
-0.11.2 (docs/bench_solver.md, "One kernel per small loop"): at `DEFAULT_THRESHOLD` the vmapped solver at
-B = 16,384 float64 ran at 1.2-1.4x the problems/s on the 2-core CPU and 1.1-1.2x on a 16-core host, with the
-same answers bit for bit, and the default sweep's episodes at 1.2x; but the compile of a large program can
-grow several-fold (each hoisted loop is one LLVM function; the test suite under the flag took 15.6 min against
-10.4), so it pays for long runs of few programs, not for many short ones, and it is not set by default. A
-one-robot control step needs far less (`qpjax.compile_control`'s one-kernel step: 65,536 bytes).
+**Small loops as one kernel.** XLA's CPU runtime executes a compiled program as a sequence of kernels
+("thunks"), one per fused operation, at a fixed cost of a few tenths of a microsecond each. The solver's
+iteration is a while loop of ~50-60 fused operations per step (an unrolled 7 x 7 masked Cholesky, its
+substitutions, the multipliers, the ratio test and the certificate), run on one problem or on a chunk of 256
+(`qpjax.solver`): there the kernels' fixed cost is a large part of the time. XLA's CPU compiler emits a while
+loop whose iteration touches fewer bytes than ``xla_cpu_small_while_loop_byte_threshold`` (1 KiB by default
+in jax 0.11) as ONE kernel, which removes that cost (`experiments.bench_solver`'s ``--xla-small-loops BYTES``).
+It is a trade, measured with jax 0.11.2 (docs/bench_solver.md, "One kernel per small loop"): at
+`DEFAULT_THRESHOLD` the vmapped solver at B = 16,384 float64 ran at 1.2-1.4x the problems/s on the 2-core CPU
+and 1.1-1.2x on a 16-core host, with the same answers bit for bit, and the default sweep's episodes at 1.2x;
+but the compile of a large program can grow several-fold (each hoisted loop is one LLVM function; the test
+suite under the flag took 15.6 min against 10.4), so it pays for long runs of few programs, not for many
+short ones, and it is not set by default. A one-robot control step needs far less
+(`qpjax.compile_control`'s one-kernel step: 65,536 bytes).
+
+**Legacy fusion emitters.** XLA's CPU compiler emits each fused operation with its MLIR fusion emitters by
+default; ``xla_cpu_disable_new_fusion_emitters`` selects its older elemental (LLVM IR) emitters. The program
+is the same, and so are the numbers (bit for bit on the solver's batches and single problems, float64 and
+float32; a gradient to 1 ulp; tests/test_realtime.py). Measured with jax 0.11.2 on the 2-core CPU
+(docs/compile_times.md, "Seventeenth session"): the solver's programs compile in ~0.6x the time (one 4 x 7
+problem 1.65-1.80 -> 1.09-1.13 s, a batch of 16,384 3.3-3.6 -> 2.6-2.7 s), but the batch runs at ~0.65x the
+problems/s (3.0e5 -> 1.9-2.0e5/s) and the default sweep's QP episodes at 0.83x; one robot's latency is the
+same. So it pays where compiling dominates: the test suite sets it (tests/conftest.py; 7.3 -> 4.5 min), and
+it is not set by default.
 """
 
 from __future__ import annotations
@@ -29,6 +41,7 @@ from qpjax.errors import QpjaxError
 DEFAULT_THRESHOLD = 16 << 20  # bytes touched per iteration: 16 MiB
 _KEY = "xla_cpu_small_while_loop_byte_threshold"
 _OPT = "--xla_backend_extra_options="
+_LEGACY = "xla_cpu_disable_new_fusion_emitters"
 
 
 def backends_started() -> bool:
@@ -40,34 +53,61 @@ def backends_started() -> bool:
     return False
 
 
-def threshold_in(flags: str) -> int | None:
-  """The small-loop threshold an XLA_FLAGS string sets (None: not set)."""
+def option_in(flags: str, key: str) -> str | None:
+  """The value that an XLA_FLAGS string gives the extra backend option `key` (None: not set)."""
   for tok in flags.split():
     if tok.startswith(_OPT):
       for entry in tok[len(_OPT):].split(","):
-        key, sep, value = entry.partition("=")
-        if sep and key == _KEY:
-          try:
-            return int(value)
-          except ValueError:
-            return None
+        k, sep, value = entry.partition("=")
+        if sep and k == key:
+          return value
   return None
+
+
+def with_option(flags: str, key: str, value: str | None) -> str:
+  """The XLA_FLAGS string `flags` with the extra backend option `key` set to `value` (None: removed); other
+  flags and other extra backend options are kept as they are."""
+  toks, extra = [], []
+  for tok in flags.split():
+    if tok.startswith(_OPT):
+      extra += [e for e in tok[len(_OPT):].split(",") if e and e.partition("=")[0] != key]
+    else:
+      toks.append(tok)
+  if value is not None:
+    extra.append(f"{key}={value}")
+  if extra:
+    toks.append(_OPT + ",".join(extra))
+  return " ".join(toks)
+
+
+def threshold_in(flags: str) -> int | None:
+  """The small-loop threshold an XLA_FLAGS string sets (None: not set)."""
+  value = option_in(flags, _KEY)
+  try:
+    return None if value is None else int(value)
+  except ValueError:
+    return None
 
 
 def with_threshold(flags: str, threshold: int | None) -> str:
   """The XLA_FLAGS string `flags` with the small-loop threshold set to `threshold` bytes (None: removed);
   other flags and other extra backend options are kept as they are."""
-  toks, extra = [], []
-  for tok in flags.split():
-    if tok.startswith(_OPT):
-      extra += [e for e in tok[len(_OPT):].split(",") if e and e.partition("=")[0] != _KEY]
-    else:
-      toks.append(tok)
-  if threshold is not None:
-    extra.append(f"{_KEY}={int(threshold)}")
-  if extra:
-    toks.append(_OPT + ",".join(extra))
-  return " ".join(toks)
+  return with_option(flags, _KEY, None if threshold is None else str(int(threshold)))
+
+
+def _set(key: str, value: str | None, already: bool, current_set: bool, override: bool) -> bool:
+  """Set the extra backend option `key` to `value` (None: removed) in ``os.environ["XLA_FLAGS"]`` unless jax
+  has started or (without `override`) XLA_FLAGS sets it to another value; `already`: it is so now."""
+  if already:  # already so (set before jax started, as far as this process can tell)
+    return True
+  if backends_started() or (current_set and not override):
+    return False
+  new = with_option(os.environ.get("XLA_FLAGS", ""), key, value)
+  if new:
+    os.environ["XLA_FLAGS"] = new
+  else:
+    os.environ.pop("XLA_FLAGS", None)
+  return True
 
 
 def small_loop_kernels(threshold: int | None = DEFAULT_THRESHOLD, *, override: bool = False) -> bool:
@@ -88,15 +128,32 @@ def small_loop_kernels(threshold: int | None = DEFAULT_THRESHOLD, *, override: b
   """
   if threshold is not None and (not isinstance(threshold, int) or isinstance(threshold, bool) or threshold < 0):
     raise QpjaxError(f"small_loop_kernels: threshold must be a non-negative int (bytes) or None, got {threshold!r}")
+  current = threshold_in(os.environ.get("XLA_FLAGS", ""))
+  return _set(_KEY, None if threshold is None else str(int(threshold)), current == threshold,
+              current is not None, override)
+
+
+def legacy_fusion_emitters_in(flags: str) -> bool:
+  """Whether an XLA_FLAGS string selects XLA's legacy fusion emitters (`legacy_fusion_emitters`)."""
+  return (option_in(flags, _LEGACY) or "").lower() in ("true", "1")
+
+
+def legacy_fusion_emitters(on: bool = True, *, override: bool = False) -> bool:
+  """Ask XLA's CPU backend to emit fused operations with its legacy elemental (LLVM IR) emitters instead of
+  its MLIR fusion emitters (the extra backend option ``xla_cpu_disable_new_fusion_emitters``), through
+  ``os.environ["XLA_FLAGS"]``: programs compile faster and may run slower (module docstring). The same
+  XLA program either way, and the same numbers (tests/test_realtime.py compares them).
+
+  Call it before the process's first jax computation. GPU programs are unaffected.
+
+  Args:
+    on: True selects the legacy emitters; False removes the setting (XLA's default emitters).
+    override: replace a value that XLA_FLAGS already sets (by default a user's setting stays).
+
+  Returns:
+    Whether XLA will use that choice: False when jax has started its backends already (XLA_FLAGS is then
+    left unchanged), or when XLA_FLAGS sets the option otherwise and `override` is False.
+  """
   flags = os.environ.get("XLA_FLAGS", "")
-  current = threshold_in(flags)
-  if current == threshold:  # already so (set before jax started, as far as this process can tell)
-    return True
-  if backends_started() or (current is not None and not override):
-    return False
-  new = with_threshold(flags, threshold)
-  if new:
-    os.environ["XLA_FLAGS"] = new
-  else:
-    os.environ.pop("XLA_FLAGS", None)
-  return True
+  return _set(_LEGACY, "true" if on else None, legacy_fusion_emitters_in(flags) == bool(on),
+              option_in(flags, _LEGACY) is not None, override)

@@ -5,7 +5,16 @@ import tempfile
 import jax
 import pytest
 
+from qpjax import xla_cpu
+
 jax.config.update("jax_enable_x64", True)
+# The suite's programs compile with XLA's legacy fusion emitters, in ~0.6x the time: the same programs and the
+# same numbers (tests/test_realtime.py::test_legacy_fusion_emitters_give_the_same_numbers checks them against
+# XLA's default emitters in a fresh process), slower to run (`qpjax.xla_cpu`). Set here, before jax starts its
+# backend, so that pytest-xdist's workers and the tests' subprocesses inherit it; QPJAX_TEST_XLA_EMITTERS=default
+# runs the suite with XLA's default emitters.
+if os.environ.get("QPJAX_TEST_XLA_EMITTERS", "legacy") != "default":
+  xla_cpu.legacy_fusion_emitters()
 
 
 def pytest_configure(config):

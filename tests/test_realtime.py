@@ -1,4 +1,5 @@
-"""compile_control: the packed, compiled control step gives qp_control's answer (cold and warm)."""
+"""compile_control: the packed, compiled control step gives qp_control's answer (cold and warm); qpjax.xla_cpu's
+process settings."""
 
 import os
 
@@ -95,3 +96,63 @@ def test_small_loop_kernels_is_a_process_setting(monkeypatch):
   out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
   assert out.returncode == 0, out.stderr
   assert out.stdout.strip().splitlines()[-1] == "True"
+
+
+def test_legacy_fusion_emitter_flag_strings():
+  from qpjax import xla_cpu
+  key = "xla_cpu_disable_new_fusion_emitters"
+  f = xla_cpu.with_option("--xla_foo=1", key, "true")
+  assert f == f"--xla_foo=1 --xla_backend_extra_options={key}=true" and xla_cpu.legacy_fusion_emitters_in(f)
+  assert xla_cpu.option_in(f, key) == "true" and xla_cpu.option_in(f, "other") is None
+  assert not xla_cpu.legacy_fusion_emitters_in(f.replace("true", "false"))
+  assert xla_cpu.with_option(xla_cpu.with_threshold(f, 8), key, None) == (
+      "--xla_foo=1 --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=8")
+
+
+def _emitter_sample():
+  """Solves whose numbers `test_legacy_fusion_emitters_give_the_same_numbers` compares across XLA's fusion
+  emitters: a staged batch (float64), a float32 batch, one problem at a time and a gradient. {name: array}."""
+  import jax.numpy as jnp
+  jax.config.update("jax_enable_x64", True)
+  from experiments.bench_solver import make_problems
+  P = make_problems(np.random.default_rng(3), 2048, 4)  # 2,048: the staged batch (solver._MIN_STAGED)
+  args = [P[k] for k in ("A", "b", "lo", "hi")]
+  out = {}
+  x, info = jax.jit(jax.vmap(qpjax.solve_box_lsq))(*args)
+  out.update(x64=x, it64=info.iterations, obj64=info.objective)
+  x, info = jax.jit(jax.vmap(qpjax.solve_box_lsq))(*(jnp.asarray(v[:512], jnp.float32) for v in args))
+  out.update(x32=x, it32=info.iterations)
+  one = jax.jit(qpjax.solve_box_lsq)
+  out["one"] = np.stack([np.asarray(one(*(v[i] for v in args))[0]) for i in range(16)])
+  A, b, lo, hi = (v[5] for v in args)
+  g = jax.grad(lambda A, b: jnp.sum(jnp.sin(jnp.arange(7.0)) * qpjax.solve_box_lsq(A, b, lo, hi)[0]), (0, 1))
+  out["gA"], out["gb"] = jax.jit(g)(A, b)
+  return {k: np.asarray(v) for k, v in out.items()}
+
+
+def test_legacy_fusion_emitters_give_the_same_numbers(tmp_path):
+  """XLA's legacy fusion emitters (which the suite compiles with: tests/conftest.py) and its default ones give the
+  same numbers: `_emitter_sample` here and in a fresh process with the other emitters; iterations equal, answers
+  to 1e-13 (measured: bit for bit but for one gradient entry, 1.7e-16 apart)."""
+  import subprocess
+  import sys
+  from qpjax import xla_cpu
+  legacy = xla_cpu.legacy_fusion_emitters_in(os.environ.get("XLA_FLAGS", ""))
+  env = dict(os.environ, JAX_PLATFORMS="cpu",
+             XLA_FLAGS=xla_cpu.with_option(os.environ.get("XLA_FLAGS", ""), "xla_cpu_disable_new_fusion_emitters",
+                                           None if legacy else "true"))
+  path = tmp_path / "other.npz"
+  code = ("import numpy as np, tests.test_realtime as t\n"
+          f"np.savez({str(path)!r}, **t._emitter_sample())\n")
+  run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600,
+                       cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+  assert run.returncode == 0, run.stderr[-2000:]
+  here, other = _emitter_sample(), dict(np.load(path))
+  assert set(here) == set(other)
+  for k in here:
+    if k.startswith("it"):
+      np.testing.assert_array_equal(here[k], other[k], err_msg=k)
+    else:
+      scale = max(float(np.abs(here[k][np.isfinite(here[k])]).max()), 1e-300)
+      np.testing.assert_allclose(here[k], other[k], rtol=1e-13, atol=1e-15 * scale, err_msg=k)
+  assert np.mean(here["it64"] > 4) > 0.01  # the batch's later stages ran
