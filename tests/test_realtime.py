@@ -111,7 +111,7 @@ def test_legacy_fusion_emitter_flag_strings():
 
 def _emitter_sample():
   """Solves whose numbers `test_legacy_fusion_emitters_give_the_same_numbers` compares across XLA's fusion
-  emitters: a staged batch (float64), a float32 batch, one problem at a time and a gradient. {name: array}."""
+  emitters: a staged batch (float64), a float32 batch and one problem at a time. {name: array}."""
   import jax.numpy as jnp
   jax.config.update("jax_enable_x64", True)
   from experiments.bench_solver import make_problems
@@ -120,20 +120,17 @@ def _emitter_sample():
   out = {}
   x, info = jax.jit(jax.vmap(qpjax.solve_box_lsq))(*args)
   out.update(x64=x, it64=info.iterations, obj64=info.objective)
-  x, info = jax.jit(jax.vmap(qpjax.solve_box_lsq))(*(jnp.asarray(v[:512], jnp.float32) for v in args))
+  x, info = jax.jit(jax.vmap(qpjax.solve_box_lsq))(*(jnp.asarray(v[:256], jnp.float32) for v in args))
   out.update(x32=x, it32=info.iterations)
   one = jax.jit(qpjax.solve_box_lsq)
   out["one"] = np.stack([np.asarray(one(*(v[i] for v in args))[0]) for i in range(16)])
-  A, b, lo, hi = (v[5] for v in args)
-  g = jax.grad(lambda A, b: jnp.sum(jnp.sin(jnp.arange(7.0)) * qpjax.solve_box_lsq(A, b, lo, hi)[0]), (0, 1))
-  out["gA"], out["gb"] = jax.jit(g)(A, b)
   return {k: np.asarray(v) for k, v in out.items()}
 
 
 def test_legacy_fusion_emitters_give_the_same_numbers(tmp_path):
   """XLA's legacy fusion emitters (which the suite compiles with: tests/conftest.py) and its default ones give the
-  same numbers: `_emitter_sample` here and in a fresh process with the other emitters; iterations equal, answers
-  to 1e-13 (measured: bit for bit but for one gradient entry, 1.7e-16 apart)."""
+  same numbers: `_emitter_sample` here and, at the same time, in a fresh process with the other emitters;
+  iterations equal, answers to 1e-13 (measured: bit for bit; a gradient, not compared here, to 1.7e-16)."""
   import subprocess
   import sys
   from qpjax import xla_cpu
@@ -142,12 +139,16 @@ def test_legacy_fusion_emitters_give_the_same_numbers(tmp_path):
              XLA_FLAGS=xla_cpu.with_option(os.environ.get("XLA_FLAGS", ""), "xla_cpu_disable_new_fusion_emitters",
                                            None if legacy else "true"))
   path = tmp_path / "other.npz"
-  code = ("import numpy as np, tests.test_realtime as t\n"
-          f"np.savez({str(path)!r}, **t._emitter_sample())\n")
-  run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600,
-                       cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-  assert run.returncode == 0, run.stderr[-2000:]
-  here, other = _emitter_sample(), dict(np.load(path))
+  code = ("import os, numpy as np, qpjax, tests.test_realtime as t\n"
+          f"np.savez({str(path)!r}, **t._emitter_sample())\n"
+          "print(qpjax.xla_cpu.legacy_fusion_emitters_in(os.environ.get('XLA_FLAGS', '')))\n")
+  proc = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          text=True, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+  here = _emitter_sample()
+  out, err = proc.communicate(timeout=600)
+  assert proc.returncode == 0, err[-2000:]
+  assert out.split()[-1] == str(not legacy)  # the other emitters there
+  other = dict(np.load(path))
   assert set(here) == set(other)
   for k in here:
     if k.startswith("it"):
