@@ -111,9 +111,14 @@ def test_legacy_fusion_emitter_flag_strings():
 
 def _emitter_sample():
   """Solves whose numbers `test_legacy_fusion_emitters_give_the_same_numbers` compares across XLA's fusion
-  emitters: a staged batch (float64), a float32 batch and one problem at a time. {name: array}."""
-  import jax.numpy as jnp
+  emitters: a staged batch (float64), a float32 batch and one problem at a time, on the CPU. {name: array}."""
   jax.config.update("jax_enable_x64", True)
+  with jax.default_device(jax.devices("cpu")[0]):
+    return _emitter_solves()
+
+
+def _emitter_solves():
+  import jax.numpy as jnp
   from experiments.bench_solver import make_problems
   P = make_problems(np.random.default_rng(3), 2048, 4)  # 2,048: the staged batch (solver._MIN_STAGED)
   args = [P[k] for k in ("A", "b", "lo", "hi")]
