@@ -28,8 +28,8 @@ float32; a gradient to 1 ulp; tests/test_realtime.py). Measured with jax 0.11.2 
 (docs/compile_times.md, "Seventeenth session"): the solver's programs compile in ~0.6x the time (one 4 x 7
 problem 1.65-1.80 -> 1.09-1.13 s, a batch of 16,384 3.3-3.6 -> 2.6-2.7 s), but the batch runs at ~0.65x the
 problems/s (3.0e5 -> 1.9-2.0e5/s) and the default sweep's QP episodes at 0.83x; one robot's latency is the
-same. So it pays where compiling dominates: the test suite sets it (tests/conftest.py; 7.3 -> 4.5 min), and
-it is not set by default.
+same. So it pays where compiling dominates: the test suite sets it (tests/conftest.py; the suite took 5.3-6.7
+min against 8.0-8.9 min with the default emitters, alternated), and it is not set by default.
 """
 
 from __future__ import annotations
