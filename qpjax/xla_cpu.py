@@ -24,8 +24,8 @@ short ones, and it is not set by default. A one-robot control step needs far les
 **Legacy fusion emitters.** XLA's CPU compiler emits each fused operation with its MLIR fusion emitters by
 default; ``xla_cpu_disable_new_fusion_emitters`` selects its older elemental (LLVM IR) emitters. The program
 is the same, and so are the numbers (bit for bit on the solver's batches and single problems, float64 and
-float32; a gradient to 1 ulp; tests/test_realtime.py). Measured with jax 0.11.2 on the 2-core CPU
-(docs/compile_times.md, "Seventeenth session"): the solver's programs compile in ~0.6x the time (one 4 x 7
+float32; a gradient within 1.7e-16; tests/test_realtime.py). Measured with jax 0.11.2 on the 2-core CPU
+(docs/compile_times.md, "Seventeenth session"): the solver's programs compile in ~0.6-0.8x the time (one 4 x 7
 problem 1.65-1.80 -> 1.09-1.13 s, a batch of 16,384 3.3-3.6 -> 2.6-2.7 s), but the batch runs at ~0.65x the
 problems/s (3.0e5 -> 1.9-2.0e5/s) and the default sweep's QP episodes at 0.83x; one robot's latency is the
 same. So it pays where compiling dominates: the test suite sets it (tests/conftest.py; the suite took 5.3-6.7
