@@ -8,7 +8,7 @@ import pytest
 from qpjax import xla_cpu
 
 jax.config.update("jax_enable_x64", True)
-# The suite's programs compile with XLA's legacy fusion emitters, in ~0.6x the time: the same programs and the
+# The suite's programs compile with XLA's legacy fusion emitters, in ~0.6-0.8x the time: the same programs and the
 # same numbers (tests/test_realtime.py::test_legacy_fusion_emitters_give_the_same_numbers checks them against
 # XLA's default emitters in a fresh process), slower to run (`qpjax.xla_cpu`). Set here, before jax starts its
 # backend, so that pytest-xdist's workers and the tests' subprocesses inherit it; QPJAX_TEST_XLA_EMITTERS=default

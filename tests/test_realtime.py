@@ -112,23 +112,19 @@ def test_legacy_fusion_emitter_flag_strings():
 def _emitter_sample():
   """Solves whose numbers `test_legacy_fusion_emitters_give_the_same_numbers` compares across XLA's fusion
   emitters: a staged batch (float64), a float32 batch and one problem at a time, on the CPU. {name: array}."""
-  jax.config.update("jax_enable_x64", True)
-  with jax.default_device(jax.devices("cpu")[0]):
-    return _emitter_solves()
-
-
-def _emitter_solves():
   import jax.numpy as jnp
   from experiments.bench_solver import make_problems
+  jax.config.update("jax_enable_x64", True)
   P = make_problems(np.random.default_rng(3), 2048, 4)  # 2,048: the staged batch (solver._MIN_STAGED)
   args = [P[k] for k in ("A", "b", "lo", "hi")]
   out = {}
-  x, info = jax.jit(jax.vmap(qpjax.solve_box_lsq))(*args)
-  out.update(x64=x, it64=info.iterations, obj64=info.objective)
-  x, info = jax.jit(jax.vmap(qpjax.solve_box_lsq))(*(jnp.asarray(v[:256], jnp.float32) for v in args))
-  out.update(x32=x, it32=info.iterations)
-  one = jax.jit(qpjax.solve_box_lsq)
-  out["one"] = np.stack([np.asarray(one(*(v[i] for v in args))[0]) for i in range(16)])
+  with jax.default_device(jax.devices("cpu")[0]):
+    x, info = jax.jit(jax.vmap(qpjax.solve_box_lsq))(*args)
+    out.update(x64=x, it64=info.iterations, obj64=info.objective)
+    x, info = jax.jit(jax.vmap(qpjax.solve_box_lsq))(*(jnp.asarray(v[:256], jnp.float32) for v in args))
+    out.update(x32=x, it32=info.iterations)
+    one = jax.jit(qpjax.solve_box_lsq)
+    out["one"] = np.stack([np.asarray(one(*(v[i] for v in args))[0]) for i in range(16)])
   return {k: np.asarray(v) for k, v in out.items()}
 
 
