@@ -328,3 +328,64 @@ def row_solve(A, Q, c):
 def null_part(Q, v):
   """The component of v (l, *bs) orthogonal to the rows of Q (k, l, *bs) (`row_basis`)."""
   return v - rmatvec(Q, matvec(Q, v))
+
+
+def lsq_solve(At, U, c):
+  r"""A least-squares solution v of :math:`\min \|A v - c\|` over the kept columns of A.
+
+  At (l, k, *bs) holds the columns of A (k, l, *bs) as rows (:math:`A^T`) and U (l, k, *bs) is
+  their `row_basis` (the columns not in play zeroed before it): in its Gram-Schmidt order column j
+  of A lies in the span of :math:`u_1 \dots u_j` (up to a dropped remainder), so :math:`R = U A`
+  is upper triangular, :math:`R_{jj} = \|`\ remainder\ :math:`\|` for a kept column and 0 for a
+  dropped one. Returns v with :math:`R v = U c` by back substitution over the kept columns
+  (:math:`v_j = 0` for a dropped one: a basic solution; unrolled, l is a few columns). Gram-Schmidt
+  least squares: :math:`A v - c` is orthogonal to the kept columns to the rounding of
+  :math:`\|A\| \|v\| + \|c\|` whatever their conditioning (the normal equations square it), so
+  a correction solved from the current residual (c = -r) is accurate to that level.
+  """
+  l = U.shape[0]
+  batch = At.ndim > 2
+  R = barrier([[dot(U[i], At[j]) for j in range(i, l)] for i in range(l)], batch)  # R[i][j - i]
+  d = barrier(matvec(U, c), batch)
+  v = [None] * l
+  for j in reversed(range(l)):
+    kept = dot(U[j], U[j]) > 0
+    s = d[j]
+    for i in range(j + 1, l):
+      s = s - R[j][i - j] * v[i]
+    # materialised (batch): each v_j feeds every earlier column, which fusion would recompute
+    v[j] = barrier(jnp.where(kept, s / jnp.where(kept, R[j][0], 1.0), 0.0), batch)
+  return jnp.stack(v)
+
+
+def _split(a):
+  """Dekker's split a = hi + lo, hi with half the significand's bits (hi * hi' exact)."""
+  f = jnp.finfo(a.dtype)
+  c = a * jnp.asarray(2.0 ** ((f.nmant + 2) // 2) + 1.0, a.dtype)
+  hi = c - (c - a)
+  return hi, a - hi
+
+
+def _two_sum(a, b):
+  """s + e = a + b exactly (Knuth)."""
+  s = a + b
+  bb = s - a
+  return s, (a - (s - bb)) + (b - bb)
+
+
+def residual2(A, x, b, A_split=None):
+  r"""A x - b (A (k, l, *bs), x (l, *bs), b (k, *bs)) as if computed in twice the working
+  precision, rounded once (Ogita, Rump & Oishi 2005, Dot2: Dekker's exact products and Knuth's
+  exact sums): accurate to :math:`\varepsilon |A x - b|` plus :math:`\varepsilon^2 (|A| |x| +
+  |b|)`, where the plain sum's rounding is :math:`\varepsilon (|A| |x| + |b|)`. A residual
+  far below :math:`\|A\| \|x\|` (an ill-conditioned, nearly consistent system) is then known to
+  its own relative precision. `A_split`: `_split(A)`, when A is reused."""
+  ah, al = _split(A) if A_split is None else A_split
+  xh, xl = _split(x)
+  s, c = -b, jnp.zeros_like(b)
+  for j in range(A.shape[1]):
+    p = A[:, j] * x[j]
+    e = ((ah[:, j] * xh[j] - p) + ah[:, j] * xl[j] + al[:, j] * xh[j]) + al[:, j] * xl[j]
+    s, e2 = _two_sum(s, p)
+    c = c + (e + e2)
+  return s + c

@@ -117,6 +117,7 @@ TOL_FACTOR = 16
 TOL_GAP = {"float64": 1e-11, "float32": 1e-6}
 FACE_ROUNDS = 2  # `_face_point`: row-space corrections (measured: 1 round 99.40 %, 2 and 3 rounds 99.67 %)
 NULL_RTOL = {"float64": 1e-10, "float32": 1e-5}  # `_face_point`: a row of A_F kept as independent
+POLISH_ROUNDS = 16  # `_polish`: least-squares active-set rounds after the face point (float64)
 _CHUNK = 256  # problems per chunk of a vmapped batch on the CPU
 
 
@@ -304,6 +305,12 @@ def _harris(dtype) -> bool:
   floor (1e-5) keeps such multipliers above rounding, and its dtol is large enough that ignoring
   multipliers down to -dtol costs objective (measured: gap up to 7.6e-5 f(0) on a rank-deficient
   problem, against 1.4e-7 with the sign test)."""
+  return jnp.dtype(dtype).itemsize >= 8
+
+
+def _polishes(dtype) -> bool:
+  """float64 decides the final face again on the least-squares problem (`_polish`); float32's
+  tolerance (1e-4 of f(0)) is far above the gradients that the normal equations lose."""
   return jnp.dtype(dtype).itemsize >= 8
 
 
@@ -527,12 +534,102 @@ def _face_point(p: _Problem, s: _State):
   return jax.lax.fori_loop(0, FACE_ROUNDS, round_, match_varying(c, p, s))[0]  # one copy of the round
 
 
+class _Polish(NamedTuple):
+  z: jax.Array  # (n) current point
+  r: jax.Array  # (m) its residual A z - b
+  wl: jax.Array  # (n) bool, held at lower
+  wu: jax.Array  # (n) bool, held at upper
+  best: tuple  # (z, residual norm, wl, wu) of the best point so far
+  done: jax.Array  # () bool
+  k: jax.Array  # () int32, rounds run
+
+
+def _polish(p: _Problem, z, wl, wu):
+  r"""The final face decided again on the least-squares problem itself (float64): a primal
+  active-set method on :math:`\min \|\hat A z - b\|` (bounded-variable least squares, Stark & Parker
+  1995) from the face point, each step a Gram-Schmidt least-squares correction on the free columns
+  (`qpjax._linalg.lsq_solve`) from a residual computed in twice the working precision
+  (`qpjax._linalg.residual2`), each multiplier from that residual.
+
+  The dual iteration decides the face on the normal equations, whose gradient
+  :math:`\hat A^T(\hat A z - b)` is known to :math:`\varepsilon_{mach}(\|A\| \|z\| + \|b\|)` only. On an
+  ill-conditioned problem whose optimum is nearly consistent (f* ~ 1e-16 f(0), singular values 1e-8
+  of the largest) the multipliers and the free gradient are below that (they are of the order of
+  :math:`\sigma_{min} \|r\|`), so the iteration can certify a face whose objective is 1e-18 .. 1e-13
+  f(0) above the optimum: outside 1e-9 of f* (measured on 1.8 % of this benchmark's ill-conditioned
+  family). With the residual known to its own relative precision they are known to
+  :math:`\varepsilon \|A\| \|r\|`. A round: the least-squares correction on the free variables, cut
+  at the box (the variable that cuts it is fixed at its bound); after a full step that no longer
+  halves the residual (iterative refinement on the face has converged), the held bound with the most
+  negative multiplier is freed; done when none is. At most `POLISH_ROUNDS` rounds. The best point is
+  taken only where it lowers the residual's norm by more than a relative 1e-10 (f by 2e-10), so
+  elsewhere the answer is the face point bit for bit; with deliberate damping it is never taken."""
+  w = jnp.where
+  batch = z.ndim > 1
+  bar = lambda tree: la.barrier(tree, batch)
+  e = lambda v: la.bcast(v, z)
+  meps = jnp.finfo(p.A.dtype).eps
+  rtol = TOL_FACTOR * float(meps)  # a column is dropped at the rounding level only: a nearly dependent one
+  #                                   gives a long step, cut at the box (a vertex), as in exact arithmetic
+  nrm = lambda r: jnp.sqrt(la.dot(r, r))
+  fro = jnp.sqrt(la.vsum(la.diag(p.H) - p.damp))
+  At = jnp.swapaxes(p.A, 0, 1)  # (n, m, *bs): the columns
+  Asp = bar(la._split(p.A))
+  res = lambda z: la.residual2(p.A, z, p.b, Asp)
+  allrows = jnp.ones(p.b.shape, bool)
+
+  def round_(c: _Polish) -> _Polish:
+    run = ~c.done
+    fr = ~(c.wl | c.wu)
+    U = bar(la.row_basis(w(fr[:, None], At, 0.0), allrows, rtol))
+    dz = bar(w(fr, la.lsq_solve(At, U, -c.r), 0.0))
+    room = w(dz > 0, p.hi - c.z, w(dz < 0, p.lo - c.z, jnp.inf))
+    ratio = w(dz != 0, room / w(dz != 0, dz, 1.0), jnp.inf)
+    t = jnp.clip(la.vmin(ratio), 0.0, 1.0)
+    full = t >= 1
+    cut = la.first_max(-ratio, fr & (dz != 0)) & e(~full)
+    z1 = jnp.clip(c.z + e(t) * dz, p.lo, p.hi)
+    z1 = w(cut & (dz > 0), p.hi, w(cut & (dz < 0), p.lo, z1))
+    r1 = bar(res(z1))
+    rn1 = nrm(r1)
+    settled = full & (rn1 >= 0.5 * nrm(c.r))  # refinement on this face has converged
+    # the multipliers from the residual's part orthogonal to the free columns: independent of the
+    # rounding of z_F, which moves A z by eps |A| |z| along them (above sigma_min ||r|| there)
+    g = la.rmatvec(p.A, la.null_part(U, r1))
+    lam = w(c.wl, g, w(c.wu, -g, 0.0))
+    neg = (c.wl | c.wu) & ~p.eq & (lam < -e(TOL_FACTOR * meps * fro * rn1)) & e(settled)
+    free = la.first_max(-lam, neg)
+    wl1 = (c.wl & ~free) | (cut & (dz < 0))
+    wu1 = (c.wu & ~free) | (cut & (dz > 0))
+    done = settled & ~la.vany(neg)
+    z1, r1, wl1, wu1, done = bar((z1, r1, wl1, wu1, done))
+    bz, brn, bwl, bwu = c.best
+    better = run & (rn1 < brn)
+    best = (w(e(better), z1, bz), w(better, rn1, brn), w(e(better), wl1, bwl), w(e(better), wu1, bwu))
+    keep = lambda new, old: w(la.bcast(run, new), new, old)
+    return _Polish(keep(z1, c.z), keep(r1, c.r), keep(wl1, c.wl), keep(wu1, c.wu), bar(best),
+                   c.done | done, c.k + run.astype(jnp.int32))
+
+  r = bar(res(z))
+  rn = nrm(r)
+  c = _Polish(z, r, wl, wu, (z, rn, wl, wu), p.delta != 0, jnp.zeros(rn.shape, jnp.int32))
+  todo = lambda c: ~c.done & (c.k < POLISH_ROUNDS)
+  c = jax.lax.while_loop(lambda c: jnp.any(todo(c)), lambda c: round_(c._replace(done=~todo(c))),
+                         match_varying(c, p))
+  bz, brn, bwl, bwu = c.best
+  take = brn < (1.0 - 1e-10) * rn
+  return w(e(take), bz, z), w(e(take), bwl, wl), w(e(take), bwu, wu)
+
+
 def _output(p: _Problem, lo, hi, s: _State, x0, bad) -> _Out:
   """The answer x = z / D (bound values exact) and its diagnostics, from the final state;
   for a non-finite input the fallback, the box point nearest to x0, and for a problem not
   converged the better of the two (`SolveInfo.converged`)."""
   w = jnp.where
-  x = w(s.wl, lo, w(s.wu, hi, jnp.clip(_face_point(p, s) / p.d, lo, hi)))
+  zf, wl, wu = _face_point(p, s), s.wl, s.wu
+  if _polishes(p.A.dtype):
+    zf, wl, wu = _polish(p, zf, wl, wu)
+  x = w(wl, lo, w(wu, hi, jnp.clip(zf / p.d, lo, hi)))
   xf = jnp.clip(x0, lo, hi)
   f = lambda x: (lambda r: la.dot(r, r) + p.delta * la.dot(x, x))(_residual_z(p, p.d * x))
   back = ~bad & ~s.conv & (f(xf) < f(x))
@@ -546,8 +643,8 @@ def _output(p: _Problem, lo, hi, s: _State, x0, bad) -> _Out:
   rr = la.dot(r, r)
   objective = 0.5 * rr + 0.5 * p.delta * la.dot(x, x)
   exact = fits_exactly(rr, la.dot(p.b, p.b))
-  at_lo = w(la.bcast(fb, x), x <= lo, s.wl)
-  at_hi = w(la.bcast(fb, x), (x >= hi) & ~at_lo, s.wu)
+  at_lo = w(la.bcast(fb, x), x <= lo, wl)
+  at_hi = w(la.bcast(fb, x), (x >= hi) & ~at_lo, wu)
   return _Out(x, at_lo, at_hi, s.it, s.conv & ~bad, w(bad, jnp.inf, residual),
               w(bad, jnp.inf, objective), exact & ~bad, s.zbar, bad, back)
 

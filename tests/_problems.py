@@ -74,9 +74,37 @@ def scale_of(lo, hi, x):
   return np.maximum(np.abs(np.concatenate([lo, hi, x], axis=-1)).max(-1), 1e-30)
 
 
+def _split(a):
+  c = a * 134217729.0  # 2^27 + 1: Dekker's split, hi with 26 bits
+  hi = c - (c - a)
+  return hi, a - hi
+
+
+def residual(A, x, b):
+  """A x - b for A (..., m, n), x (..., n), b (..., m) (broadcast), float64, as if computed in twice
+  the precision and rounded once (Ogita-Rump-Oishi Dot2: Dekker's exact products, Knuth's exact
+  sums). The plain sum's rounding, eps |A| |x|, is above the residual of a nearly consistent
+  ill-conditioned problem's optimum, so float64 objectives of two points near it differ by noise
+  (measured: 3e-9 relative between two answers 3e-17 apart, whose exact objectives are equal)."""
+  A = np.asarray(A, np.float64); x = np.asarray(x, np.float64)[..., None, :]
+  s = -np.asarray(b, np.float64); c = np.zeros_like(s)
+  ah, al = _split(A); xh, xl = _split(x)
+  with np.errstate(invalid="ignore", over="ignore"):
+    for j in range(A.shape[-1]):
+      p = A[..., j] * x[..., j]
+      e = ((ah[..., j] * xh[..., j] - p) + ah[..., j] * xl[..., j] + al[..., j] * xh[..., j]) + al[..., j] * xl[..., j]
+      t = s + p
+      bb = t - s
+      c = c + (e + ((s - (t - bb)) + (p - bb)))
+      s = t
+  r = s + c
+  return np.where(np.isfinite(r), r, np.einsum("...ij,...j->...i", A, x[..., 0, :]) - b)
+
+
 def objective(A, b, x, damping=0.0):
-  """1/2||A x - b||^2 + 1/2 damping ||A||_F^2 ||x||^2, batched, float64."""
-  r = np.einsum("bij,bj->bi", A, x) - b
+  """1/2||A x - b||^2 + 1/2 damping ||A||_F^2 ||x||^2, batched, float64 (the residual accurate to
+  its own relative precision: `residual`)."""
+  r = residual(A, x, b)
   d = damping * np.sum(A * A, axis=(1, 2))
   return 0.5 * np.sum(r * r, -1) + 0.5 * d * np.sum(x * x, -1)
 
@@ -155,7 +183,7 @@ def exact_optimum(A, b, lo, hi, damping=0.0):
     else:
       ok = np.ones((B, len(pats)), bool)
     x = np.clip(x, lo[:, None], hi[:, None])
-    r = np.einsum("bij,bpj->bpi", Aa, x) - ba[:, None, :]
+    r = residual(Aa[:, None], x, ba[:, None, :])
     f = np.where(ok, 0.5 * np.sum(r * r, -1), np.inf)
     p = np.argmin(f, -1)
     fp = f[np.arange(B), p]
