@@ -230,12 +230,12 @@ def test_rounding_level_change_of_b_barely_moves_the_answer(problems, solve64):
 
 def test_consistent_ill_conditioned_tasks_reach_the_rounding_level(problems, solve64):
   """b = A x* with x* inside the box (f* = 0), A ill-conditioned (condition up to 1e8): the answer's
-  residual is driven to the rounding level of A x by the output's row-space correction on the
-  final face (`solver._face_point`), which the proximal refinement alone does not reach where
-  the singular values are below sqrt(eps) (before it: 61 % of these problems within 1e-9, largest
-  f / f(0) 2.1e-11). Not all reach it: where the iteration's face has a bound active that x* does
-  not need and the correction is cut at the box (measured: 96.95 % of these, 96.7 % of 2,000
-  others; docs/bench_solver.md). 2,000 problems: the warm-start test's program."""
+  residual is driven to the rounding level of A x. The proximal refinement alone does not reach it
+  where the singular values are below sqrt(eps) (61 % of these within 1e-9, largest f / f(0)
+  2.1e-11); the face point's row-space correction took it to 96.95 % (1.6e-12), missing where the
+  iteration's face holds a bound that x* does not need; the output's least-squares active set
+  (`solver._polish`) frees it: 100 %, largest f / f(0) ~1e-30 (docs/bench_solver.md). 2,000
+  problems: the warm-start test's program."""
   n = len(problems[0]) // 2
   A, b, lo, hi = make_problems(np.random.default_rng(14), n, "consistent")
   x, info = _cold(solve64, A, b, lo, hi)
@@ -243,9 +243,80 @@ def test_consistent_ill_conditioned_tasks_reach_the_rounding_level(problems, sol
   ok = rel <= 1e-21  # objective_error <= 1e-9 where f* = 0
   print(f"\nconsistent, condition up to 1e8: {ok.mean():.2%} within 1e-9 (f <= 1e-21 f(0)); "
         f"largest f / f(0) {rel.max():.1e}")
-  assert ok.mean() >= 0.95, ok.mean()
-  assert rel.max() <= 1e-11, rel.max()
+  assert ok.all(), ok.mean()
+  assert rel.max() <= 1e-25, rel.max()
   assert np.all(info.converged) and np.all((x >= lo) & (x <= hi))
+
+
+def test_nearly_consistent_ill_conditioned_problems_are_exact(solve64):
+  """The benchmark's ill-conditioned family (experiments/bench_solver.py: singular values down to
+  1e-8 of the largest, b = A x_s with x_s a few box widths out, half of them with noise), m = 2..6
+  padded to 6 rows: every problem within 1e-9 of the exact optimum's objective. Their optima are
+  nearly consistent (f* down to 1e-17 f(0)), so the multipliers that decide the face are of the order
+  of sigma_min ||r||, below the rounding of the normal equations' gradient: the dual iteration alone
+  left 1.8 % of them outside 1e-9 (objective 1e-18 .. 1e-13 f(0) too high), which the output's
+  least-squares active set on a residual in twice the precision (`solver._polish`) decides again.
+  2,000 problems: the warm-start test's program."""
+  from experiments.bench_solver import make_problems as bench_problems
+  rng = np.random.default_rng(0)
+  parts = []
+  for m in range(2, 7):
+    P = bench_problems(rng, 400, m, family="illcond", p_inf=0.0)
+    A = np.concatenate([P["A"], np.zeros((400, M_PAD - m, 7))], 1)
+    b = np.concatenate([P["b"], np.zeros((400, M_PAD - m))], 1)
+    parts.append((A, b, P["lo"], P["hi"]))
+  A, b, lo, hi = [np.concatenate(p) for p in zip(*parts)]
+  _, f_ref = exact_optimum(A, b, lo, hi)
+  x, info = _cold(solve64, A, b, lo, hi)
+  err = objective_error(A, b, x, f_ref)
+  print(f"\nbenchmark ill-conditioned family: {np.mean(err <= TOL):.2%} within 1e-9, largest error {err.max():.1e}")
+  assert np.all(err <= TOL), (np.mean(err <= TOL), err.max())
+  assert np.all((x >= lo) & (x <= hi))
+
+
+def test_residual_in_twice_the_precision():
+  """`_linalg.residual2` (Dot2) against exact rational arithmetic: A x - b rounded once, where the plain
+  float64 sum of a nearly consistent system is off by up to its own size."""
+  from fractions import Fraction
+  rng = np.random.default_rng(3)
+  A = rng.standard_normal((4, 7, 40)) * 10.0 ** rng.uniform(-3, 3, (1, 7, 40))
+  x = rng.standard_normal((7, 40))
+  b = np.einsum("ijb,jb->ib", A, x) * (1 + 1e-13 * rng.standard_normal((4, 40)))
+  r2 = np.asarray(jax.jit(la.residual2)(A, x, b))
+  r1 = np.einsum("ijb,jb->ib", A, x) - b
+  exact = np.array([[float(sum(Fraction(A[i, j, k]) * Fraction(x[j, k]) for j in range(7)) - Fraction(b[i, k]))
+                     for k in range(40)] for i in range(4)])
+  assert np.max(np.abs(r2 - exact) / np.abs(exact)) <= 2.3e-16
+  assert np.max(np.abs(r1 - exact) / np.abs(exact)) > 1e-3  # what it is for
+
+
+def test_gram_schmidt_least_squares_matches_lstsq():
+  """`_linalg.lsq_solve` on `row_basis` of the free columns: the least-squares solution of lstsq where
+  the free columns are independent (condition up to 1e3), and lstsq's residual on every face (also
+  underdetermined ones); a column dependent on earlier free ones to rounding gets 0 (a basic
+  solution)."""
+  rng = np.random.default_rng(4)
+  B, m, n = 64, 5, 7
+  A = rng.standard_normal((B, m, n))
+  U, _, Vt = np.linalg.svd(A, full_matrices=False)
+  A = np.einsum("bik,bk,bkj->bij", U, np.logspace(0, -3, m)[None].repeat(B, 0), Vt)
+  A[:, :, 6] = A[:, :, 0] - 2 * A[:, :, 1]  # dependent on columns 0 and 1
+  c = rng.standard_normal((B, m))
+  free = rng.random((B, n)) < 0.6
+  At = np.moveaxis(A, 0, -1).swapaxes(0, 1)  # (n, m, B): the columns
+  f = jax.jit(lambda At, free, c: la.lsq_solve(At, la.row_basis(jnp.where(free[:, None], At, 0.0),
+                                                                  jnp.ones(c.shape, bool), 1e-14), c))
+  v = np.moveaxis(np.asarray(f(At, free.T, c.T)), -1, 0)
+  for k in range(B):
+    F = np.nonzero(free[k])[0]
+    assert np.all(v[k][~free[k]] == 0)
+    ref = np.linalg.lstsq(A[k][:, F], c[k], rcond=None)[0]
+    r, rr = A[k] @ v[k] - c[k], A[k][:, F] @ ref - c[k]
+    assert np.linalg.norm(r) <= np.linalg.norm(rr) + 1e-12 * np.linalg.norm(c[k])
+    if np.linalg.matrix_rank(A[k][:, F]) == len(F):  # independent free columns: the unique solution
+      assert np.allclose(v[k][F], ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
+    elif len(F) <= m and free[k][0] and free[k][1]:  # dependent only through column 6: dropped
+      assert v[k][6] == 0
 
 
 def test_free_motion_is_the_pseudo_inverse():
