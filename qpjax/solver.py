@@ -117,7 +117,9 @@ TOL_FACTOR = 16
 TOL_GAP = {"float64": 1e-11, "float32": 1e-6}
 FACE_ROUNDS = 2  # `_face_point`: row-space corrections (measured: 1 round 99.40 %, 2 and 3 rounds 99.67 %)
 NULL_RTOL = {"float64": 1e-10, "float32": 1e-5}  # `_face_point`: a row of A_F kept as independent
-POLISH_ROUNDS = 16  # `_polish`: least-squares active-set rounds after the face point (float64)
+POLISH_ROUNDS = 16  # `_polish_rounds`: least-squares active-set rounds after the face point (float64)
+POLISH_FIRST = 2  # a batch's rounds for every problem; then the ones not done, gathered (`_output_all`)
+POLISH_GATHER = 8  # a GPU's batch: the gathered rounds take 1 / POLISH_GATHER of the batch at a time
 _CHUNK = 256  # problems per chunk of a vmapped batch on the CPU
 
 
@@ -540,11 +542,12 @@ class _Polish(NamedTuple):
   wl: jax.Array  # (n) bool, held at lower
   wu: jax.Array  # (n) bool, held at upper
   best: tuple  # (z, residual norm, wl, wu) of the best point so far
+  start: tuple  # (z, residual norm, wl, wu) of the face point
   done: jax.Array  # () bool
   k: jax.Array  # () int32, rounds run
 
 
-def _polish(p: _Problem, z, wl, wu):
+def _polish_rounds(p: _Problem, c, rounds, z=None, wl=None, wu=None):
   r"""The final face decided again on the least-squares problem itself (float64): a primal
   active-set method on :math:`\min \|\hat A z - b\|` (bounded-variable least squares, Stark & Parker
   1995) from the face point, each step a Gram-Schmidt least-squares correction on the free columns
@@ -563,8 +566,14 @@ def _polish(p: _Problem, z, wl, wu):
   halves the residual (iterative refinement on the face has converged), the held bound with the most
   negative multiplier is freed; done when none is. At most `POLISH_ROUNDS` rounds. The best point is
   taken only where it lowers the residual's norm by more than a relative 1e-10 (f by 2e-10), so
-  elsewhere the answer is the face point bit for bit; with deliberate damping it is never taken."""
+  elsewhere the answer is the face point bit for bit; with deliberate damping it is never taken
+  (`_polish_result`).
+
+  Runs the state c (a `_Polish`) until every problem is done or has run `rounds` rounds; c = None: the
+  initial state at the face point z on the face (wl, wu). A batch runs `POLISH_FIRST` rounds for every
+  problem, then gathers the others (`_output_all`): a few need a dozen rounds."""
   w = jnp.where
+  z = z if c is None else c.z
   batch = z.ndim > 1
   bar = lambda tree: la.barrier(tree, batch)
   e = lambda v: la.bcast(v, z)
@@ -607,28 +616,48 @@ def _polish(p: _Problem, z, wl, wu):
     better = run & (rn1 < brn)
     best = (w(e(better), z1, bz), w(better, rn1, brn), w(e(better), wl1, bwl), w(e(better), wu1, bwu))
     keep = lambda new, old: w(la.bcast(run, new), new, old)
-    return _Polish(keep(z1, c.z), keep(r1, c.r), keep(wl1, c.wl), keep(wu1, c.wu), bar(best),
+    return _Polish(keep(z1, c.z), keep(r1, c.r), keep(wl1, c.wl), keep(wu1, c.wu), bar(best), c.start,
                    c.done | done, c.k + run.astype(jnp.int32))
 
-  r = bar(res(z))
-  rn = nrm(r)
-  c = _Polish(z, r, wl, wu, (z, rn, wl, wu), p.delta != 0, jnp.zeros(rn.shape, jnp.int32))
-  todo = lambda c: ~c.done & (c.k < POLISH_ROUNDS)
-  c = jax.lax.while_loop(lambda c: jnp.any(todo(c)), lambda c: round_(c._replace(done=~todo(c))),
-                         match_varying(c, p))
-  bz, brn, bwl, bwu = c.best
+  if c is None:
+    r = bar(res(z))
+    rn = nrm(r)
+    return _Polish(z, r, wl, wu, (z, rn, wl, wu), (z, rn, wl, wu), p.delta != 0, jnp.zeros(rn.shape, jnp.int32))
+  todo = lambda c: ~c.done & (c.k < rounds)
+  return jax.lax.while_loop(lambda c: jnp.any(todo(c)), lambda c: round_(c._replace(done=~todo(c))),
+                            match_varying(c, p))
+
+
+def _polish_start(p: _Problem, z, wl, wu) -> _Polish:
+  """The state of `_polish` at the face point z on the face (wl, wu)."""
+  return _polish_rounds(p, None, 0, z, wl, wu)
+
+
+def _polish_result(c: _Polish):
+  """(z, wl, wu): the best point of `_polish` where it lowers the face point's residual norm by more than a
+  relative 1e-10, else the face point."""
+  (bz, brn, bwl, bwu), (z, rn, wl, wu) = c.best, c.start
+  w, e = jnp.where, lambda v: la.bcast(v, z)
   take = brn < (1.0 - 1e-10) * rn
   return w(e(take), bz, z), w(e(take), bwl, wl), w(e(take), bwu, wu)
 
 
-def _output(p: _Problem, lo, hi, s: _State, x0, bad) -> _Out:
-  """The answer x = z / D (bound values exact) and its diagnostics, from the final state;
-  for a non-finite input the fallback, the box point nearest to x0, and for a problem not
-  converged the better of the two (`SolveInfo.converged`)."""
+def _polish(p: _Problem, z, wl, wu):
+  """`_polish_rounds` from the face point to the end, in one loop (one problem, or a batch at once)."""
+  return _polish_result(_polish_rounds(p, _polish_start(p, z, wl, wu), POLISH_ROUNDS))
+
+
+def _output(p: _Problem, lo, hi, s: _State, x0, bad, face=None) -> _Out:
+  """The answer x = z / D (bound values exact) and its diagnostics, from the final state and the final
+  point and face (zf, wl, wu) `face` (None: computed here, `_face_point` and `_polish`); for a non-finite
+  input the fallback, the box point nearest to x0, and for a problem not converged the better of the two
+  (`SolveInfo.converged`)."""
   w = jnp.where
-  zf, wl, wu = _face_point(p, s), s.wl, s.wu
-  if _polishes(p.A.dtype):
-    zf, wl, wu = _polish(p, zf, wl, wu)
+  if face is None:
+    face = _face_point(p, s), s.wl, s.wu
+    if _polishes(p.A.dtype):
+      face = _polish(p, *face)
+  zf, wl, wu = face
   x = w(wl, lo, w(wu, hi, jnp.clip(zf / p.d, lo, hi)))
   xf = jnp.clip(x0, lo, hi)
   f = lambda x: (lambda r: la.dot(r, r) + p.delta * la.dot(x, x))(_residual_z(p, p.d * x))
@@ -725,8 +754,31 @@ def _round(clean, tol, s, todo, cap: int, k, chunk, trip: int = 1):
 
 
 def _output_all(clean, s, chunk):
-  """`_output` of the batch (batch-leading clean args and state of `_staged`)."""
-  return _chunked(lambda a, s0: _output(_problem(*a[:7]), a[2], a[3], s0, a[7], a[8]), (clean, s), chunk)
+  """`_output` of the batch (batch-leading clean args and state of `_staged`). In float64 the output's
+  `_polish` runs `POLISH_FIRST` rounds for every problem, then, in rounds of `chunk` problems (CPU) or
+  1 / `POLISH_GATHER` of the batch (a GPU), the ones not done, gathered, to the end."""
+  out = lambda a, s0, face: _output(_problem(*a[:7]), a[2], a[3], s0, a[7], a[8], face)
+  if not _polishes(clean[0].dtype):
+    return _chunked(lambda a, s0: out(a, s0, (_face_point(_problem(*a[:7]), s0), s0.wl, s0.wu)), (clean, s), chunk)
+
+  def first(a, s0):
+    p = _problem(*a[:7])
+    return _polish_rounds(p, _polish_start(p, _face_point(p, s0), s0.wl, s0.wu), POLISH_FIRST)
+
+  c = _chunked(first, (clean, s), chunk)
+  size = clean[0].shape[0]
+  cap = chunk or -(-size // POLISH_GATHER)
+  todo = lambda c: ~c.done & (c.k < POLISH_ROUNDS)
+
+  def gathered(c):
+    idx = jnp.nonzero(todo(c), size=cap, fill_value=size)[0]
+    take = lambda v: jnp.take(v, idx, axis=0, mode="clip")
+    sub = _chunked(lambda a, c0: _polish_rounds(_problem(*a[:7]), c0, POLISH_ROUNDS),
+                   jax.tree.map(take, (clean, c)), chunk)
+    return jax.tree.map(lambda v, u: v.at[idx].set(u, mode="drop"), c, sub)
+
+  c = jax.lax.while_loop(lambda c: jnp.any(todo(c)), gathered, match_varying(c, clean))
+  return _chunked(lambda a, s0, c0: out(a, s0, _polish_result(c0)), (clean, s, c), chunk)
 
 
 def _straggler_rounds(clean, tol, s, stages, iters: int, chunk: int):

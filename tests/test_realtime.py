@@ -131,7 +131,9 @@ def _emitter_sample():
 def test_legacy_fusion_emitters_give_the_same_numbers(tmp_path):
   """XLA's legacy fusion emitters (which the suite compiles with: tests/conftest.py) and its default ones give the
   same numbers: `_emitter_sample` here and, at the same time, in a fresh process with the other emitters;
-  iterations equal, answers to 1e-13 (measured: bit for bit; a gradient, not compared here, to 1.7e-16)."""
+  iterations equal, answers to 1e-13 (measured: bit for bit; a gradient, not compared here, to 1.7e-16), but for
+  at most 0.1 % of the float64 batch, whose objective must agree (measured: one problem of 2,048 whose x differs
+  by 3e-11 at the same objective since the output's least-squares active set, `solver._polish`)."""
   import subprocess
   import sys
   from qpjax import xla_cpu
@@ -154,6 +156,11 @@ def test_legacy_fusion_emitters_give_the_same_numbers(tmp_path):
   for k in here:
     if k.startswith("it"):
       np.testing.assert_array_equal(here[k], other[k], err_msg=k)
+    elif k == "x64":  # the output's least-squares active set may end at another point of the same objective
+      scale = float(np.abs(here[k]).max())
+      off = ~np.isclose(here[k], other[k], rtol=1e-13, atol=1e-15 * scale).all(-1)
+      assert off.mean() <= 1e-3, np.nonzero(off)
+      np.testing.assert_allclose(here["obj64"][off], other["obj64"][off], rtol=1e-13)
     else:
       scale = max(float(np.abs(here[k][np.isfinite(here[k])]).max()), 1e-300)
       np.testing.assert_allclose(here[k], other[k], rtol=1e-13, atol=1e-15 * scale, err_msg=k)
