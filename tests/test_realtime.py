@@ -160,7 +160,8 @@ def test_legacy_fusion_emitters_give_the_same_numbers(tmp_path):
       scale = float(np.abs(here[k]).max())
       off = ~np.isclose(here[k], other[k], rtol=1e-13, atol=1e-15 * scale).all(-1)
       assert off.mean() <= 1e-3, np.nonzero(off)
-      np.testing.assert_allclose(here["obj64"][off], other["obj64"][off], rtol=1e-13)
+      np.testing.assert_allclose(here["obj64"][off], other["obj64"][off], rtol=1e-13,
+                                 atol=1e-15 * float(np.abs(here["obj64"]).max()))  # (f ~ 1e-33 where f* = 0)
     else:
       scale = max(float(np.abs(here[k][np.isfinite(here[k])]).max()), 1e-300)
       np.testing.assert_allclose(here[k], other[k], rtol=1e-13, atol=1e-15 * scale, err_msg=k)
