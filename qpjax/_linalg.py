@@ -358,7 +358,7 @@ def lsq_solve(At, U, c):
   return jnp.stack(v)
 
 
-def _split(a):
+def split(a):
   """Dekker's split a = hi + lo, hi with half the significand's bits (hi * hi' exact)."""
   f = jnp.finfo(a.dtype)
   c = a * jnp.asarray(2.0 ** ((f.nmant + 2) // 2) + 1.0, a.dtype)
@@ -379,9 +379,9 @@ def residual2(A, x, b, A_split=None):
   exact sums): accurate to :math:`\varepsilon |A x - b|` plus :math:`\varepsilon^2 (|A| |x| +
   |b|)`, where the plain sum's rounding is :math:`\varepsilon (|A| |x| + |b|)`. A residual
   far below :math:`\|A\| \|x\|` (an ill-conditioned, nearly consistent system) is then known to
-  its own relative precision. `A_split`: `_split(A)`, when A is reused."""
-  ah, al = _split(A) if A_split is None else A_split
-  xh, xl = _split(x)
+  its own relative precision. `A_split`: `split(A)`, when A is reused."""
+  ah, al = split(A) if A_split is None else A_split
+  xh, xl = split(x)
   s, c = -b, jnp.zeros_like(b)
   for j in range(A.shape[1]):
     p = A[:, j] * x[j]

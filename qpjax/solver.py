@@ -118,8 +118,7 @@ TOL_GAP = {"float64": 1e-11, "float32": 1e-6}
 FACE_ROUNDS = 2  # `_face_point`: row-space corrections (measured: 1 round 99.40 %, 2 and 3 rounds 99.67 %)
 NULL_RTOL = {"float64": 1e-10, "float32": 1e-5}  # `_face_point`: a row of A_F kept as independent
 POLISH_ROUNDS = 16  # `_polish_rounds`: least-squares active-set rounds after the face point (float64)
-POLISH_FIRST = 2  # a batch's rounds for every problem; then the ones not done, gathered (`_output_all`)
-POLISH_GATHER = 8  # a GPU's batch: the gathered rounds take 1 / POLISH_GATHER of the batch at a time
+POLISH_GATHER = 8  # a GPU's batch: the polished problems are gathered 1 / POLISH_GATHER of the batch at a time
 _CHUNK = 256  # problems per chunk of a vmapped batch on the CPU
 
 
@@ -547,7 +546,7 @@ class _Polish(NamedTuple):
   k: jax.Array  # () int32, rounds run
 
 
-def _polish_rounds(p: _Problem, c, rounds, z=None, wl=None, wu=None):
+def _polish_rounds(p: _Problem, c, rounds):
   r"""The final face decided again on the least-squares problem itself (float64): a primal
   active-set method on :math:`\min \|\hat A z - b\|` (bounded-variable least squares, Stark & Parker
   1995) from the face point, each step a Gram-Schmidt least-squares correction on the free columns
@@ -569,11 +568,10 @@ def _polish_rounds(p: _Problem, c, rounds, z=None, wl=None, wu=None):
   elsewhere the answer is the face point bit for bit; with deliberate damping it is never taken
   (`_polish_result`).
 
-  Runs the state c (a `_Polish`) until every problem is done or has run `rounds` rounds; c = None: the
-  initial state at the face point z on the face (wl, wu). A batch runs `POLISH_FIRST` rounds for every
-  problem, then gathers the others (`_output_all`): a few need a dozen rounds."""
+  Runs the state c (a `_Polish`, from `_polish_start`) until every problem is done or has run `rounds`
+  rounds. A batch runs it on the problems whose face point is not certified, gathered (`_output_all`)."""
   w = jnp.where
-  z = z if c is None else c.z
+  z = c.z
   batch = z.ndim > 1
   bar = lambda tree: la.barrier(tree, batch)
   e = lambda v: la.bcast(v, z)
@@ -583,7 +581,7 @@ def _polish_rounds(p: _Problem, c, rounds, z=None, wl=None, wu=None):
   nrm = lambda r: jnp.sqrt(la.dot(r, r))
   fro = jnp.sqrt(la.vsum(la.diag(p.H) - p.damp))
   At = jnp.swapaxes(p.A, 0, 1)  # (n, m, *bs): the columns
-  Asp = bar(la._split(p.A))
+  Asp = bar(la.split(p.A))
   res = lambda z: la.residual2(p.A, z, p.b, Asp)
   allrows = jnp.ones(p.b.shape, bool)
 
@@ -619,18 +617,25 @@ def _polish_rounds(p: _Problem, c, rounds, z=None, wl=None, wu=None):
     return _Polish(keep(z1, c.z), keep(r1, c.r), keep(wl1, c.wl), keep(wu1, c.wu), bar(best), c.start,
                    c.done | done, c.k + run.astype(jnp.int32))
 
-  if c is None:
-    r = bar(res(z))
-    rn = nrm(r)
-    return _Polish(z, r, wl, wu, (z, rn, wl, wu), (z, rn, wl, wu), p.delta != 0, jnp.zeros(rn.shape, jnp.int32))
   todo = lambda c: ~c.done & (c.k < rounds)
   return jax.lax.while_loop(lambda c: jnp.any(todo(c)), lambda c: round_(c._replace(done=~todo(c))),
                             match_varying(c, p))
 
 
 def _polish_start(p: _Problem, z, wl, wu) -> _Polish:
-  """The state of `_polish` at the face point z on the face (wl, wu)."""
-  return _polish_rounds(p, None, 0, z, wl, wu)
+  """The state of `_polish_rounds` at the face point z on the face (wl, wu), done where the point is
+  certified as it is: by weak duality (`_tests`) from the accurate residual, gap <= 1e-10 f, or a task
+  realised to rounding, f <= `TOL_GAP`^2 f(0) (measured: ~90 % of the benchmark's problems), or with
+  deliberate damping."""
+  w = jnp.where
+  r = la.barrier(la.residual2(p.A, z, p.b), z.ndim > 1)
+  rn = jnp.sqrt(la.dot(r, r))
+  g = la.rmatvec(p.A, r)
+  term = jnp.maximum(w(g == 0, 0.0, g * (z - p.lo)), w(g == 0, 0.0, g * (z - p.hi)))  # g_j z_j - min(g_j lo_j, g_j hi_j)
+  f = 0.5 * rn * rn
+  certified = (la.vsum(term) <= 1e-10 * f) | (f <= TOL_GAP["float64"] ** 2 * 0.5 * la.dot(p.b, p.b))
+  return _Polish(z, r, wl, wu, (z, rn, wl, wu), (z, rn, wl, wu), (p.delta != 0) | certified,
+                 jnp.zeros(rn.shape, jnp.int32))
 
 
 def _polish_result(c: _Polish):
@@ -754,31 +759,34 @@ def _round(clean, tol, s, todo, cap: int, k, chunk, trip: int = 1):
 
 
 def _output_all(clean, s, chunk):
-  """`_output` of the batch (batch-leading clean args and state of `_staged`). In float64 the output's
-  `_polish` runs `POLISH_FIRST` rounds for every problem, then, in rounds of `chunk` problems (CPU) or
-  1 / `POLISH_GATHER` of the batch (a GPU), the ones not done, gathered, to the end."""
-  out = lambda a, s0, face: _output(_problem(*a[:7]), a[2], a[3], s0, a[7], a[8], face)
+  """`_output` of the batch (batch-leading clean args and state of `_staged`). In float64, every problem's
+  output is first that of its face point, and the problems whose face point is not certified by
+  `_polish_start` are then gathered, `chunk` at a time (CPU) or 1 / `POLISH_GATHER` of the batch (a GPU), and
+  their output computed again after `_polish`: a few percent of the problems, some of them a dozen rounds."""
+  face = lambda p, s0: (_face_point(p, s0), s0.wl, s0.wu)
+  out = lambda a, s0, f: _output(_problem(*a[:7]), a[2], a[3], s0, a[7], a[8], f(_problem(*a[:7]), s0))
   if not _polishes(clean[0].dtype):
-    return _chunked(lambda a, s0: out(a, s0, (_face_point(_problem(*a[:7]), s0), s0.wl, s0.wu)), (clean, s), chunk)
+    return _chunked(lambda a, s0: out(a, s0, face), (clean, s), chunk)
 
   def first(a, s0):
     p = _problem(*a[:7])
-    return _polish_rounds(p, _polish_start(p, _face_point(p, s0), s0.wl, s0.wu), POLISH_FIRST)
+    fp = face(p, s0)
+    return _output(p, a[2], a[3], s0, a[7], a[8], fp), _polish_start(p, *fp).done
 
-  c = _chunked(first, (clean, s), chunk)
+  o, done = _chunked(first, (clean, s), chunk)
   size = clean[0].shape[0]
   cap = chunk or -(-size // POLISH_GATHER)
-  todo = lambda c: ~c.done & (c.k < POLISH_ROUNDS)
 
   def gathered(c):
-    idx = jnp.nonzero(todo(c), size=cap, fill_value=size)[0]
+    o, done = c
+    idx = jnp.nonzero(~done, size=cap, fill_value=size)[0]
     take = lambda v: jnp.take(v, idx, axis=0, mode="clip")
-    sub = _chunked(lambda a, c0: _polish_rounds(_problem(*a[:7]), c0, POLISH_ROUNDS),
-                   jax.tree.map(take, (clean, c)), chunk)
-    return jax.tree.map(lambda v, u: v.at[idx].set(u, mode="drop"), c, sub)
+    sub = _chunked(lambda a, s0: out(a, s0, lambda p, s0: _polish(p, *face(p, s0))),
+                   jax.tree.map(take, (clean, s)), chunk)
+    put = lambda v, u: v.at[idx].set(u, mode="drop")
+    return jax.tree.map(put, o, sub), put(done, True)
 
-  c = jax.lax.while_loop(lambda c: jnp.any(todo(c)), gathered, match_varying(c, clean))
-  return _chunked(lambda a, s0, c0: out(a, s0, _polish_result(c0)), (clean, s, c), chunk)
+  return jax.lax.while_loop(lambda c: ~jnp.all(c[1]), gathered, match_varying((o, done), clean, s))[0]
 
 
 def _straggler_rounds(clean, tol, s, stages, iters: int, chunk: int):
