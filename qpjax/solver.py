@@ -764,14 +764,19 @@ def _output_all(clean, s, chunk):
   `_polish_start` are then gathered, `chunk` at a time (CPU) or 1 / `POLISH_GATHER` of the batch (a GPU), and
   their output computed again after `_polish`: a few percent of the problems, some of them a dozen rounds."""
   face = lambda p, s0: (_face_point(p, s0), s0.wl, s0.wu)
-  out = lambda a, s0, f: _output(_problem(*a[:7]), a[2], a[3], s0, a[7], a[8], f(_problem(*a[:7]), s0))
+
+  def out(a, s0, f):
+    """The output of one chunk with the final face f(p, s0), the scaled problem p built once: (out, p, face)."""
+    p = _problem(*a[:7])
+    fp = f(p, s0)
+    return _output(p, a[2], a[3], s0, a[7], a[8], fp), p, fp
+
   if not _polishes(clean[0].dtype):
-    return _chunked(lambda a, s0: out(a, s0, face), (clean, s), chunk)
+    return _chunked(lambda a, s0: out(a, s0, face)[0], (clean, s), chunk)
 
   def first(a, s0):
-    p = _problem(*a[:7])
-    fp = face(p, s0)
-    return _output(p, a[2], a[3], s0, a[7], a[8], fp), _polish_start(p, *fp).done
+    o, p, fp = out(a, s0, face)
+    return o, _polish_start(p, *fp).done
 
   o, done = _chunked(first, (clean, s), chunk)
   size = clean[0].shape[0]
@@ -781,7 +786,7 @@ def _output_all(clean, s, chunk):
     o, done = c
     idx = jnp.nonzero(~done, size=cap, fill_value=size)[0]
     take = lambda v: jnp.take(v, idx, axis=0, mode="clip")
-    sub = _chunked(lambda a, s0: out(a, s0, lambda p, s0: _polish(p, *face(p, s0))),
+    sub = _chunked(lambda a, s0: out(a, s0, lambda p, s0: _polish(p, *face(p, s0)))[0],
                    jax.tree.map(take, (clean, s)), chunk)
     put = lambda v, u: v.at[idx].set(u, mode="drop")
     return jax.tree.map(put, o, sub), put(done, True)
