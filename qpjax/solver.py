@@ -836,7 +836,7 @@ def _iterate(iters: int, warm: bool):
     args = [a if bt else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
             for a, bt in zip(args, in_batched)]
     cpu = lambda *a: _cpu_staged(a, iters, warm)
-    gpu = (lambda *a: _gpu_staged(a, iters, warm)) if _traces_gpu_program() else cpu
+    gpu = (lambda *a: (_gpu_lanes if GPU_KERNEL else _gpu_staged)(a, iters, warm)) if _traces_gpu_program() else cpu
     out = jax.lax.platform_dependent(*args, cpu=cpu, default=gpu)  # one branch when both are `cpu`
     return out, jax.tree.map(lambda _: True, out)
 
@@ -865,6 +865,25 @@ def _gpu_staged(args, iters: int, warm: bool):
   32.0 ms), float64 1.24x; the same answers to rounding (docs/bench_solver_gpu.md)."""
   with la.fused():
     return _staged(args, iters, None, warm, GPU_TRIP)
+
+
+GPU_KERNEL = False
+GPU_LANES = 64
+GPU_WARPS = 2
+
+
+def _gpu_lanes(args, iters: int, warm: bool):
+  """The batch on a GPU as one Pallas kernel (`qpjax._pallas.lane_map`): each block of `GPU_LANES` problems
+  runs `_iterate_impl` with its matrices in registers, until its own problems are done."""
+
+  from qpjax import _pallas  # Pallas is imported where a GPU's program is traced
+
+  def f(*a):
+    with la.fused():
+      return _iterate_impl(*a, iters=iters, warm=warm)
+
+  out = _pallas.lane_map(f, jax.tree.map(_to_trailing, tuple(args)), GPU_LANES, num_warps=GPU_WARPS)
+  return jax.tree.map(_to_leading, out)
 
 
 def _final(A, b, lo, hi, w, eps, damping, zbar, at_lo, at_hi, x_loop):
