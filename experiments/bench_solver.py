@@ -502,6 +502,11 @@ class BenchSolverConfig:
                         "loop in as many processes: XLA runs one program on one core (1: one device only)")
   peers: str = _S("auto", "'auto' (the installed ones), 'none'", choices=("auto", "none"))
   peer_max_batch: int = _S(16384, "largest batch timed for the jax peers (daqp loop: 2000 problems, rate)")
+  gpu_program: str = _S("xla", "a batch on an NVIDIA GPU: 'xla' (the staged batch program) or 'pallas' (every "
+                        "block of --gpu-lanes problems solved in one Pallas kernel, qpjax._pallas; "
+                        "qpjax.solver.GPU_PROGRAM)", choices=("xla", "pallas"))
+  gpu_lanes: int = _S(64, "problems per program of the Pallas kernel's grid (qpjax.solver.GPU_LANES)")
+  gpu_warps: int = _S(2, "warps per program of the Pallas kernel (qpjax.solver.GPU_WARPS)")
   stages: str = _S("default", "'default' (qpjax.solver.STAGES) or 'single' (no straggler compaction)",
                   choices=("default", "single"))
   rows: tuple[int, ...] = _S((4, 16), "comma-separated row counts p of the rows section (solve_lsq against "
@@ -530,7 +535,8 @@ def parse_args(argv=None) -> BenchSolverConfig:
   """
   r = CLI.parse(argv)
   r.at_least(sizes=1, iters=1, m=1, cpu_devices=1, acc_per_m=1, repeats=1, latency_reps=0, peer_max_batch=1,
-             control_episodes=0, control_steps=1, rows=1, rows_acc=1, rows_sizes=1, xla_small_loops=0)
+             control_episodes=0, control_steps=1, rows=1, rows_acc=1, rows_sizes=1, xla_small_loops=0, gpu_lanes=1,
+             gpu_warps=1)
   if not r.settings.sizes:
     raise QpjaxError(f"{r.where('sizes')}: no batch size given")
   if max(r.settings.rows, default=0) > 16:
@@ -562,6 +568,7 @@ def _main(argv=None) -> int:
 
   if args.stages == "single":
     solver.STAGES = ((None, 1),)
+  solver.GPU_PROGRAM, solver.GPU_LANES, solver.GPU_WARPS = args.gpu_program, args.gpu_lanes, args.gpu_warps
   K = solver.DEFAULT_ITERS if args.iters is None else args.iters
   sizes = list(args.sizes)
   dtypes = [d for d in args.dtypes.split(",") if d]
@@ -732,14 +739,14 @@ def _main(argv=None) -> int:
   meta = dict(device=_device_name(jax), backend=jax.default_backend(), jax=jax.__version__,
               date=datetime.datetime.now().isoformat(timespec="seconds"),
               load_avg=os.getloadavg() if hasattr(os, "getloadavg") else None, n=n, iters=K,
-              stages=[list(s) for s in solver.STAGES], argv=_cli.to_json(args),
+              stages=[list(s) for s in solver.STAGES], argv=_cli.to_json(args), gpu_program=solver.GPU_PROGRAM,
               cpu_dispatch="inline" if qpjax.xla_cpu.inline_execution_on() else "asynchronous",
               xla_flags=os.environ.get("XLA_FLAGS", ""))
   os.makedirs(args.out, exist_ok=True)
   with open(os.path.join(args.out, "results.json"), "w") as fh:
     json.dump(dict(meta=meta, **results), fh, indent=1)
   md = [f"Device: {meta['device']}; jax {meta['jax']}; {meta['date']}; load average {meta['load_avg']}; "
-        f"iters cap {K}; stages {meta['stages']}; CPU dispatch {meta['cpu_dispatch']}; "
+        f"iters cap {K}; stages {meta['stages']}; GPU program {meta['gpu_program']}; CPU dispatch {meta['cpu_dispatch']}; "
         f"XLA_FLAGS '{meta['xla_flags']}'", ""]
   if results["latency"]:
     lat = results["latency"]

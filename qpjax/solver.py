@@ -836,8 +836,12 @@ def _iterate(iters: int, warm: bool):
     args = [a if bt else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
             for a, bt in zip(args, in_batched)]
     cpu = lambda *a: _cpu_staged(a, iters, warm)
-    gpu = (lambda *a: (_gpu_lanes if GPU_KERNEL else _gpu_staged)(a, iters, warm)) if _traces_gpu_program() else cpu
-    out = jax.lax.platform_dependent(*args, cpu=cpu, default=gpu)  # one branch when both are `cpu`
+    branches = dict(cpu=cpu, default=cpu)  # one branch when every one is `cpu`
+    if _traces_gpu_program():
+      branches["default"] = lambda *a: _gpu_staged(a, iters, warm)
+      if GPU_PROGRAM == "pallas":
+        branches["cuda"] = lambda *a: _gpu_lanes(a, iters, warm)
+    out = jax.lax.platform_dependent(*args, **branches)
     return out, jax.tree.map(lambda _: True, out)
 
   return f
@@ -867,7 +871,9 @@ def _gpu_staged(args, iters: int, warm: bool):
     return _staged(args, iters, None, warm, GPU_TRIP)
 
 
-GPU_KERNEL = False
+# A batch on an NVIDIA GPU: "xla" (`_gpu_staged`, the default) or "pallas" (`_gpu_lanes`), read when the batch
+# is traced; the kernel's lanes (problems per program of its grid) and warps per program.
+GPU_PROGRAM = "xla"
 GPU_LANES = 64
 GPU_WARPS = 2
 
