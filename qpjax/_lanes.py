@@ -120,7 +120,7 @@ def _apply(prim, params, ents, dtypes, lanes):
         return np.asarray(bool(x)) if absorbing else ents[1 - i]
   shape = (lanes,) if any(np.shape(x) == (lanes,) for x in ents) else ()
   args = [_dyn(x, d, shape) for x, d in zip(ents, dtypes)]
-  if name == "is_finite":  # Triton has no isfinite: |x| <= max is true for the same values
+  if name == "is_finite":  # as |x| <= max: true for the same values, and lowered by any kernel language
     return lax.le(lax.abs(args[0]), jnp.asarray(np.finfo(dtypes[0]).max, dtypes[0]))
   return prim.bind(*args, **params)
 
