@@ -872,7 +872,8 @@ def _gpu_staged(args, iters: int, warm: bool):
 
 
 # A batch on an NVIDIA GPU: "xla" (`_gpu_staged`, the default) or "pallas" (`_gpu_lanes`), read when the batch
-# is traced; the kernel's lanes (problems per program of its grid) and warps per program.
+# is traced: set before the first batched solve (jax reuses a traced program: `jax.clear_caches()` after a change);
+# the kernel's lanes (problems per program of its grid) and warps per program.
 GPU_PROGRAM = "xla"
 GPU_LANES = 64
 GPU_WARPS = 2
