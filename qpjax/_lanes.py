@@ -170,7 +170,7 @@ class Evaluator:
 
   # -- jaxprs ---------------------------------------------------------------------------------------
   def eval_closed(self, closed, args):
-    return self.eval_jaxpr(closed.jaxpr, [np.asarray(c) for c in closed.consts], args)
+    return self.eval_jaxpr(closed.jaxpr, _consts(closed), args)
 
   def eval_jaxpr(self, jaxpr, consts, args):
     env = {}
@@ -308,12 +308,12 @@ class Evaluator:
     flat0 = [x for v, a in zip(init, avals) for x in self.flatten(v, a)]
 
     def cond(flat):
-      out = self.eval_jaxpr(p["cond_jaxpr"].jaxpr, list(p["cond_jaxpr"].consts),
+      out = self.eval_jaxpr(p["cond_jaxpr"].jaxpr, _consts(p["cond_jaxpr"]),
                             list(cconsts) + self.unflatten(avals, flat))[0]
       return _scalar(out)
 
     def body(flat):
-      outs = self.eval_jaxpr(p["body_jaxpr"].jaxpr, list(p["body_jaxpr"].consts),
+      outs = self.eval_jaxpr(p["body_jaxpr"].jaxpr, _consts(p["body_jaxpr"]),
                              list(bconsts) + self.unflatten(avals, flat))
       return [x for v, a in zip(outs, avals) for x in self.flatten(v, a)]
 
@@ -334,7 +334,7 @@ class Evaluator:
       ys_all = []
       for t in (reversed(range(length)) if p["reverse"] else range(length)):
         x_t = [self._index0(x, t) for x in xs]
-        outs = self.eval_jaxpr(body.jaxpr, list(body.consts), list(consts) + carry + x_t)
+        outs = self.eval_jaxpr(body.jaxpr, _consts(body), list(consts) + carry + x_t)
         carry, ys = outs[:ncar], outs[ncar:]
         ys_all.append(ys)
       if p["reverse"]:
@@ -347,7 +347,7 @@ class Evaluator:
     flat0 = [x for v, a in zip(carry, avals) for x in self.flatten(v, a)]
 
     def step(_, flat):
-      outs = self.eval_jaxpr(body.jaxpr, list(body.consts), list(consts) + self.unflatten(avals, flat))
+      outs = self.eval_jaxpr(body.jaxpr, _consts(body), list(consts) + self.unflatten(avals, flat))
       return [x for v, a in zip(outs, avals) for x in self.flatten(v, a)]
 
     return self.unflatten(avals, lax.fori_loop(0, length, step, flat0))
@@ -362,6 +362,11 @@ class Evaluator:
       return np.stack([np.asarray(v) for v in vs])
     vs = [_as_lanes(v, self.lanes) for v in vs]
     return _Lanes(np.stack([v.e for v in vs]), vs[0].lane, vs[0].dtype)
+
+
+def _consts(closed):
+  """A closed jaxpr's constants, as numpy arrays (constants of the evaluation)."""
+  return [np.asarray(c) for c in closed.consts]
 
 
 def _fold2(op, a, b, lanes):
