@@ -746,7 +746,8 @@ def _main(argv=None) -> int:
   with open(os.path.join(args.out, "results.json"), "w") as fh:
     json.dump(dict(meta=meta, **results), fh, indent=1)
   md = [f"Device: {meta['device']}; jax {meta['jax']}; {meta['date']}; load average {meta['load_avg']}; "
-        f"iters cap {K}; stages {meta['stages']}; GPU program {meta['gpu_program']}; CPU dispatch {meta['cpu_dispatch']}; "
+        f"iters cap {K}; stages {meta['stages']}; GPU program {meta['gpu_program']}; "
+        f"CPU dispatch {meta['cpu_dispatch']}; "
         f"XLA_FLAGS '{meta['xla_flags']}'", ""]
   if results["latency"]:
     lat = results["latency"]

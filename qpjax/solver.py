@@ -882,7 +882,6 @@ GPU_WARPS = 2
 def _gpu_lanes(args, iters: int, warm: bool):
   """The batch on a GPU as one Pallas kernel (`qpjax._pallas.lane_map`): each block of `GPU_LANES` problems
   runs `_iterate_impl` with its matrices in registers, until its own problems are done."""
-
   from qpjax import _pallas  # Pallas is imported where a GPU's program is traced
 
   def f(*a):
