@@ -151,22 +151,24 @@ class Evaluator:
     shape = (self.lanes,) if v.lane else ()
     return [_dyn(x, aval.dtype, shape) for x in v.e.flat]
 
+  def layout(self, aval):
+    """(lane, lead): whether a jaxpr value of this type has the lane axis, and the shape of its entries' array."""
+    lane = len(aval.shape) > 0 and aval.shape[-1] == self.lanes
+    return lane, tuple(aval.shape[:-1] if lane else aval.shape)
+
   def unflatten(self, avals, flat):
     out, k = [], 0
     for a in avals:
-      lane = len(a.shape) > 0 and a.shape[-1] == self.lanes
-      lead = tuple(a.shape[:-1]) if lane else tuple(a.shape)
-      n = int(np.prod(lead, dtype=int))
+      lane, lead = self.layout(a)
       e = _obj(lead)
       for i, idx in enumerate(np.ndindex(*lead)):
         e[idx] = flat[k + i]
-      k += n
+      k += self.count(a)
       out.append(_Lanes(e, lane, a.dtype))
     return out
 
   def count(self, aval):
-    lane = len(aval.shape) > 0 and aval.shape[-1] == self.lanes
-    return int(np.prod(aval.shape[:-1] if lane else aval.shape, dtype=int))
+    return int(np.prod(self.layout(aval)[1], dtype=int))
 
   # -- jaxprs ---------------------------------------------------------------------------------------
   def eval_closed(self, closed, args):
