@@ -879,17 +879,28 @@ GPU_LANES = 64
 GPU_WARPS = 2
 
 
-def _gpu_lanes(args, iters: int, warm: bool):
-  """The batch on a GPU as one Pallas kernel (`qpjax._pallas.lane_map`): each block of `GPU_LANES` problems
-  runs `_iterate_impl` with its matrices in registers, until its own problems are done."""
+def _gpu_lanes(args, iters: int, warm: bool, interpret: bool = False):
+  """The batch on a GPU with its iteration as one Pallas kernel (`qpjax._pallas.lane_map`): the scaled problems,
+  tolerances and first iterates are computed over the whole batch (`_init`, as in `_gpu_staged`), then each
+  block of `GPU_LANES` problems runs `_run` with its matrices in registers, until its own problems are done,
+  and the output (`_output_all`: the face point, float64's polish) is computed over the batch again
+  (``interpret``: Pallas' interpreter, for tests on the CPU).
+
+  Only the loop is a kernel (2,328 operations on (L,) values in float32 against 7,721 for the whole solve): the
+  whole solve as one kernel had not compiled after 260 s on an H100 (float32); the loop alone compiles in
+  107 s (float32) and 119 s (float64) on an H200, against XLA's 20 and 26 s (docs/bench_solver_gpu.md)."""
   from qpjax import _pallas  # Pallas is imported where a GPU's program is traced
 
-  def f(*a):
-    with la.fused():
-      return _iterate_impl(*a, iters=iters, warm=warm)
+  def stage1(A, b, lo, hi, w, eps, damping, al, au, x0):
+    A, b, lo, hi, w, x0, bad = _sanitize(A, b, lo, hi, w, x0)
+    p, tol, s0 = _init(A, b, lo, hi, w, eps, damping, al, au, warm)
+    run = lambda p, tol, s: _run(p, tol, s, iters)
+    s = _pallas.lane_map(run, (p, tol, s0), GPU_LANES, num_warps=GPU_WARPS, interpret=interpret)
+    return (A, b, lo, hi, w, eps, damping, x0, bad), s
 
-  out = _pallas.lane_map(f, jax.tree.map(_to_trailing, tuple(args)), GPU_LANES, num_warps=GPU_WARPS)
-  return jax.tree.map(_to_leading, out)
+  with la.fused():
+    clean, s = _chunked(stage1, tuple(args), None)
+    return _output_all(clean, s, None)
 
 
 def _final(A, b, lo, hi, w, eps, damping, zbar, at_lo, at_hi, x_loop):

@@ -100,8 +100,9 @@ def test_evaluator_names_an_unsupported_primitive():
 
 @pytest.mark.parametrize("dtype", ["float64"])
 def test_the_gpu_kernel_s_solve_on_the_cpu(dtype):
-  """The GPU's kernel (`solver._gpu_lanes`: the solve of every block of problems in one Pallas kernel) run by
-  Pallas' interpreter on the CPU: the same iterations and final faces as the batch program, and every problem
+  """The GPU's kernel program (`solver._gpu_lanes`: the iteration of every block of problems in one Pallas
+  kernel) run by Pallas' interpreter on the CPU: the same iterations and final faces as the GPU's XLA program
+  (`solver._gpu_staged`), and every problem
   within 1e-9 of the exact optimum's objective."""
   rng = np.random.default_rng(7)
   parts = [make_problems(rng, 7, fam, n=3, m_pad=3) for fam in ("gaussian", "rank", "illcond", "equality")]
@@ -113,16 +114,11 @@ def test_the_gpu_kernel_s_solve_on_the_cpu(dtype):
           np.zeros(lo.shape))
   args = tuple(jnp.asarray(a, dtype) if a.dtype.kind == "f" else jnp.asarray(a) for a in args)
 
-  def f(*a):
-    with la.fused():
-      return solver._iterate_impl(*a, iters=solver.DEFAULT_ITERS, warm=False)
-
-  trailing = jax.tree.map(solver._to_trailing, args)
-  ref = jax.jit(f)(*trailing)
-  got = jax.jit(lambda *a: _pallas.lane_map(f, a, LANES, interpret=True))(*trailing)
+  ref = jax.jit(lambda *a: solver._gpu_staged(a, solver.DEFAULT_ITERS, False))(*args)
+  got = jax.jit(lambda *a: solver._gpu_lanes(a, solver.DEFAULT_ITERS, False, interpret=True))(*args)
   np.testing.assert_array_equal(got.it, ref.it)
   np.testing.assert_array_equal(got.at_lo, ref.at_lo)
   np.testing.assert_array_equal(got.at_hi, ref.at_hi)
   assert np.all(np.asarray(got.conv))
-  err = objective_error(A, b, np.asarray(got.x).T, f_ref)
+  err = objective_error(A, b, np.asarray(got.x), f_ref)
   assert np.all(err <= 1e-9), err.max()
