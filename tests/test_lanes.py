@@ -122,3 +122,32 @@ def test_the_gpu_kernel_s_solve_on_the_cpu(dtype):
   assert np.all(np.asarray(got.conv))
   err = objective_error(A, b, np.asarray(got.x), f_ref)
   assert np.all(err <= 1e-9), err.max()
+
+
+@pytest.mark.filterwarnings("ignore:The Pallas Triton backend is deprecated:DeprecationWarning")
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_the_gpu_kernel_lowers_to_triton_with_few_memory_operations(dtype, monkeypatch):
+  """The GPU's kernel program lowered for CUDA from the CPU (an H100 assumed): every primitive of the solver's loop
+  has a Triton lowering, and the kernel moves its rows in a few block loads and stores (Triton's coalescing pass
+  costs a pass over the whole kernel per memory operation: one per row compiled for minutes)."""
+  from jax._src.pallas.triton import gpu_info, lowering
+  monkeypatch.setattr(gpu_info, "get_gpu_info", lambda: gpu_info.get_gpu_info_from_version(gpu_info.GpuVersion.H100))
+  modules = []
+  lower = lowering.lower_jaxpr_to_triton_module
+
+  def capture(*a, **k):
+    r = lower(*a, **k)
+    modules.append(r.module.operation.get_asm())
+    return r
+
+  monkeypatch.setattr(lowering, "lower_jaxpr_to_triton_module", capture)
+  B, m, n = 1000, 4, 7
+  S = jax.ShapeDtypeStruct
+  args = (S((B, m, n), dtype), S((B, m), dtype), S((B, n), dtype), S((B, n), dtype), S((B, m), dtype),
+          S((B,), dtype), S((B,), dtype), S((B, n), bool), S((B, n), bool), S((B, n), dtype))
+  jax.jit(lambda *a: solver._gpu_lanes(a, solver.DEFAULT_ITERS, False)).trace(*args).lower(
+      lowering_platforms=("cuda",))
+  [text] = modules
+  assert "scf.while" in text
+  memory_ops = text.count("tt.load") + text.count("tt.store")
+  assert 2 <= memory_ops <= 8, memory_ops
